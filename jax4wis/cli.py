@@ -1,0 +1,261 @@
+"""``jax4wis`` command line: open-loop manoeuvres and batched data generation.
+
+Every command validates its arguments before any work, prints one line and exits
+with code 2 on bad input, and writes its output folder atomically (into a
+temporary sibling, renamed at the end), so a failed run never leaves half a result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+from jax4wis import manoeuvres, units
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line instead of usage + message
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _positive(name):
+    def parse(s):
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}") from None
+        if not v > 0 or v != v or v == float("inf"):
+            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {s}")
+        return v
+    return parse
+
+
+def _friction(s):
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"friction must be a number, got {s!r}") from None
+    if not 0.0 < v <= 1.5:
+        raise argparse.ArgumentTypeError(f"friction must be in (0, 1.5], got {s}")
+    return v
+
+
+def _count(s):
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {s}")
+    return v
+
+
+def _manoeuvre(s):
+    if s not in manoeuvres.NAMES:
+        raise argparse.ArgumentTypeError(
+            f"unknown manoeuvre {s!r}; valid: {', '.join(manoeuvres.NAMES)}")
+    return s
+
+
+def _patch(s):
+    try:
+        mu, x0, x1 = (float(v) for v in s.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--patch wants MU,X0,X1, got {s!r}") from None
+    if not 0.0 < mu <= 1.5:
+        raise argparse.ArgumentTypeError(f"patch friction must be in (0, 1.5], got {mu}")
+    if not x1 > x0:
+        raise argparse.ArgumentTypeError(f"patch end X1 must be beyond start X0, got {s!r}")
+    return mu, x0, x1
+
+
+@contextlib.contextmanager
+def _atomic_dir(out, overwrite):
+    """Yield a temporary folder that becomes ``out`` only if the body succeeds."""
+    out = os.path.abspath(out)
+    if os.path.exists(out):
+        if not os.path.isdir(out):
+            raise UsageError(f"--out {out} exists and is not a folder")
+        if os.listdir(out) and not overwrite:
+            raise UsageError(f"--out {out} already holds data; pass --overwrite to replace it")
+    parent = os.path.dirname(out)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=".tmp-" + os.path.basename(out) + "-", dir=parent)
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if os.path.exists(out):
+        trash = tmp + ".old"
+        os.rename(out, trash)
+        os.rename(tmp, out)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.rename(tmp, out)
+
+
+def _build_parser():
+    p = _Parser(prog="jax4wis", description=(
+        "jax4wis: batched, differentiable 4WISD vehicle simulation in JAX. "
+        "Units on the command line are the ones in the flag names (km/h, deg, s, Hz); "
+        "everything inside is SI."))
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    o = sub.add_parser("open-loop", help="run one open-loop manoeuvre on the truth plant",
+                       description="Run one open-loop manoeuvre (per-wheel steer and torque "
+                       "commands) on the truth plant; write the trajectory (trajectory.npz), "
+                       "PNG plots and the configuration (config.json).")
+    o.add_argument("--manoeuvre", type=_manoeuvre, required=True,
+                   help=f"one of: {', '.join(manoeuvres.NAMES)}")
+    o.add_argument("--speed-kmh", type=_positive("speed"), default=80.0,
+                   help="initial speed [km/h] (default 80)")
+    o.add_argument("--mu", type=_friction, default=0.85, help="road friction (default 0.85)")
+    o.add_argument("--patch", type=_patch, default=None, metavar="MU,X0,X1",
+                   help="a full-width friction patch MU from X0 to X1 [m], e.g. 0.2,60,120")
+    o.add_argument("--seconds", type=_positive("duration"), default=10.0,
+                   help="duration [s] (default 10)")
+    o.add_argument("--amplitude-deg", type=float, default=None,
+                   help="front road-wheel steer amplitude [deg] (default per manoeuvre: "
+                   + ", ".join(f"{k} {v[0]}" for k, v in manoeuvres.DEFAULTS.items()) + ")")
+    o.add_argument("--period-s", type=_positive("period"), default=None,
+                   help="manoeuvre period [s] (default per manoeuvre)")
+    o.add_argument("--start-s", type=float, default=1.0, help="manoeuvre start [s] (default 1)")
+    o.add_argument("--rear-ratio", type=float, default=0.0,
+                   help="rear steer as a fraction of front steer (default 0: front steering)")
+    o.add_argument("--torque-amp", type=float, default=0.0,
+                   help="per-wheel random multisine torque amplitude [N m] (default 0)")
+    o.add_argument("--seed", type=int, default=0, help="seed of the random multisines")
+    o.add_argument("--out", required=True, help="output folder (created; must be empty)")
+    o.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+
+    g = sub.add_parser("generate", help="generate a batched training data set",
+                       description="Run a large batch of varied open-loop rollouts (speeds "
+                       "40-120 km/h, friction patches 0.1-1.0 at random places, all "
+                       "manoeuvres at random amplitudes) in one compiled program, and write "
+                       "shards of sensor signals, inputs and true tire forces with "
+                       "metadata.json. Same seed, same bytes.")
+    g.add_argument("--scenarios", type=_count, required=True, help="number of scenarios")
+    g.add_argument("--seconds", type=_positive("duration"), required=True,
+                   help="duration of each scenario [s]")
+    g.add_argument("--rate-hz", type=_positive("rate"), default=1000.0,
+                   help="sample rate of the data [Hz]; must divide the plant's 1000 Hz "
+                   "(default 1000)")
+    g.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    g.add_argument("--chunk", type=_count, default=128,
+                   help="scenarios per compiled call and per shard (default 128); bounds memory")
+    g.add_argument("--out", required=True, help="output folder (created; must be empty)")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _cmd_open_loop(a):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jax4wis import plots, rollout, vehicle
+    from jax4wis.params import PlantConfig, RoadParams, VehicleParams
+
+    amp_deg, period = manoeuvres.DEFAULTS[a.manoeuvre]
+    amp_deg = amp_deg if a.amplitude_deg is None else a.amplitude_deg
+    period = period if a.period_s is None else a.period_s
+    if abs(amp_deg) > 90:
+        raise UsageError(f"--amplitude-deg must be within +-90 deg, got {amp_deg}")
+    with _atomic_dir(a.out, a.overwrite) as tmp:
+        params = VehicleParams()
+        road = (RoadParams.patch(a.mu, *a.patch) if a.patch else RoadParams.uniform(a.mu))
+        cfg = PlantConfig()
+        n = int(round(a.seconds / cfg.control_dt))
+        if n < 1:
+            raise UsageError(f"--seconds {a.seconds} is shorter than one control step")
+        speed = units.kmh(a.speed_kmh)
+        man = manoeuvres.make(a.manoeuvre, units.deg(amp_deg), t0=a.start_s, period=period,
+                              rear_ratio=a.rear_ratio, torque_amp=a.torque_amp)
+        t = np.arange(1, n + 1) * cfg.control_dt
+
+        @jax.jit
+        def run(key):
+            steer, torque = manoeuvres.commands(params, man, jnp.asarray(t - cfg.control_dt),
+                                                speed, key)
+            s0 = vehicle.initial_state(params, speed)
+            _, (states, outs) = rollout.simulate(params, road, s0, vehicle.Command(steer, torque),
+                                                 cfg)
+            return steer, torque, states, outs
+
+        t_start = time.perf_counter()
+        steer, torque, states, outs = jax.block_until_ready(run(jax.random.key(a.seed)))
+        wall = time.perf_counter() - t_start
+        arrays = {"t_s": t, "steer_cmd_rad": steer, "torque_cmd_Nm": torque}
+        arrays.update({f"state_{k}": v for k, v in vars(states).items()})
+        arrays.update({f"out_{k}": v for k, v in outs._asdict().items()})
+        arrays = {k: np.asarray(v) for k, v in arrays.items()}
+        bad = [k for k, v in arrays.items() if not np.all(np.isfinite(v))]
+        if bad:
+            raise RuntimeError(f"simulation went non-finite in {', '.join(bad)}")
+        np.savez(os.path.join(tmp, "trajectory.npz"), **arrays)
+        plots.open_loop(arrays, road, tmp, title=f"{a.manoeuvre}, {a.speed_kmh:g} km/h, "
+                        f"mu {a.mu:g}" + (f", patch {a.patch}" if a.patch else ""))
+        cfg_json = {k: v for k, v in vars(a).items() if k not in ("func",)}
+        cfg_json.update(amplitude_deg=amp_deg, period_s=period, plant_dt_s=cfg.dt,
+                        control_dt_s=cfg.control_dt)
+        with open(os.path.join(tmp, "config.json"), "w") as f:
+            json.dump(cfg_json, f, indent=1, sort_keys=True)
+    print(f"open-loop {a.manoeuvre}: {n} control steps in {wall:.1f} s (compile included); "
+          f"max |ay| {np.abs(arrays['out_ay']).max() / units.G:.2f} g, "
+          f"max |yaw rate| {units.to_deg(np.abs(arrays['state_r']).max()):.1f} deg/s -> {a.out}")
+    return 0
+
+
+def _cmd_generate(a):
+    from jax4wis import datagen
+
+    try:
+        datagen.config_for_rate(a.rate_hz)
+    except ValueError as e:
+        raise UsageError(f"--rate-hz: {e}") from None
+    if int(round(a.seconds * a.rate_hz)) < 1:
+        raise UsageError(f"--seconds {a.seconds} at {a.rate_hz} Hz gives no sample")
+    t0 = time.perf_counter()
+    with _atomic_dir(a.out, a.overwrite) as tmp:
+        meta = datagen.generate(tmp, a.scenarios, a.seconds, a.rate_hz, a.seed, chunk=a.chunk,
+                                progress=not a.no_progress)
+    wall = time.perf_counter() - t0
+    msg = (f"generate: {meta['scenarios_written']} scenarios x {a.seconds:g} s at "
+           f"{a.rate_hz:g} Hz in {len(meta['shards'])} shards, {wall:.1f} s -> {a.out}")
+    if meta["dropped"]:
+        ids = ", ".join(str(d["index"]) for d in meta["dropped"])
+        msg += f"\n  dropped {len(meta['dropped'])} non-finite scenarios (seed {a.seed}, index {ids})"
+    print(msg)
+    return 0
+
+
+def main(argv=None):
+    parser = _build_parser()
+    try:
+        a = parser.parse_args(argv)
+        return {"open-loop": _cmd_open_loop, "generate": _cmd_generate}[a.command](a)
+    except UsageError as e:
+        msg = str(e)
+        if not msg.startswith("jax4wis"):
+            msg = f"jax4wis {getattr(a, 'command', '')}: error: {msg}".replace("  ", " ")
+        print(msg.splitlines()[0], file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jax4wis: interrupted; no output written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""Figures for command-line runs (matplotlib, Agg backend; no display needed).
+
+Plots convert to the units people read (deg, deg/s, g, kN) at this edge only.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from jax4wis import units
+from jax4wis.params import WHEELS
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def open_loop(a, road, out_dir, title=""):
+    """Write overview.png, wheels.png and path.png from an open-loop trajectory dict."""
+    plt = _plt()
+    t = a["t_s"]
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    ax[0, 0].plot(t, units.to_deg(a["steer_cmd_rad"]), "--", lw=0.8)
+    ax[0, 0].set_prop_cycle(None)
+    ax[0, 0].plot(t, units.to_deg(a["state_delta"]))
+    ax[0, 0].set(ylabel="road-wheel steer [deg]", title="steer (dashed: command)")
+    ax[0, 0].legend(WHEELS, fontsize=8)
+    ax[0, 1].plot(t, units.to_deg(a["state_r"]))
+    ax[0, 1].set(ylabel="yaw rate [deg/s]", title="yaw rate")
+    ax[1, 0].plot(t, a["out_ay"] / units.G, label="ay")
+    ax[1, 0].plot(t, a["out_ax"] / units.G, label="ax")
+    ax[1, 0].set(ylabel="acceleration [g]", xlabel="t [s]", title="accelerations")
+    ax[1, 0].legend(fontsize=8)
+    ax[1, 1].plot(t, units.to_deg(a["state_roll"]), label="roll")
+    ax[1, 1].plot(t, units.to_deg(a["state_pitch"]), label="pitch")
+    ax[1, 1].set(ylabel="angle [deg]", xlabel="t [s]", title="roll and pitch")
+    ax[1, 1].legend(fontsize=8)
+    for x in ax.flat:
+        x.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "overview.png"), dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(3, 1, figsize=(10, 9), sharex=True)
+    for k, (key, lab) in enumerate((("out_fz", "wheel load Fz"), ("out_fx", "longitudinal Fx"),
+                                    ("out_fy", "lateral Fy"))):
+        ax[k].plot(t, a[key] / 1000.0)
+        ax[k].set(ylabel=f"{lab} [kN]")
+        ax[k].grid(alpha=0.3)
+    ax[0].legend(WHEELS, fontsize=8, ncol=4)
+    ax[-1].set(xlabel="t [s]")
+    ax[0].set_title("wheel loads and tire forces (wheel frame)")
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "wheels.png"), dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(11, 3.5))
+    x, y = a["state_x"], a["state_y"]
+    for k in range(np.size(road.patch_mu)):
+        x0, x1 = float(np.ravel(road.patch_x0)[k]), float(np.ravel(road.patch_x1)[k])
+        ax.axvspan(x0, x1, color="tab:blue", alpha=0.15,
+                   label=f"mu {float(np.ravel(road.patch_mu)[k]):.2f}" if k == 0 else None)
+    ax.plot(x, y, color="k")
+    ax.set(xlabel="X [m]", ylabel="Y [m]", title=f"path (road mu {float(road.mu_base):.2f})")
+    if np.size(road.patch_mu):
+        ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "path.png"), dpi=110)
+    plt.close(fig)

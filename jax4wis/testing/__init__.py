@@ -1,0 +1,1 @@
+"""Test and benchmark helpers: independent reference implementations of the plant."""

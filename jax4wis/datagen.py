@@ -134,8 +134,19 @@ def config_for_rate(rate_hz) -> PlantConfig:
     return PlantConfig(dt=1.0 / _PLANT_RATE_HZ, n_sub=int(round(n_sub)))
 
 
+_BATCH_FNS = {}
+
+
 def make_batch_fn(params: VehicleParams, n_steps: int, cfg: PlantConfig):
-    """A jitted ``(keys (B,)) -> (scenarios, logs)``: sampling and rollout in one program."""
+    """A jitted ``(keys (B,)) -> (scenarios, logs)``: sampling and rollout in one program.
+
+    Cached for the default parameters, so repeated runs of one shape compile once.
+    """
+    if params is None:
+        key = (n_steps, cfg)
+        if key not in _BATCH_FNS:
+            _BATCH_FNS[key] = make_batch_fn(VehicleParams(), n_steps, cfg)
+        return _BATCH_FNS[key]
     seconds = n_steps * cfg.control_dt
 
     @jax.jit
@@ -171,13 +182,13 @@ def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
         raise ValueError(f"scenarios: must be >= 1, got {n_scenarios}")
     if not seconds > 0:
         raise ValueError(f"seconds: must be > 0, got {seconds}")
-    params = VehicleParams() if params is None else params
     cfg = config_for_rate(rate_hz)
     n_steps = int(round(seconds * rate_hz))
     if n_steps < 1:
         raise ValueError(f"seconds x rate gives no sample: {seconds} s at {rate_hz} Hz")
     chunk = max(1, min(chunk, n_scenarios))
     batch = batch_fn or make_batch_fn(params, n_steps, cfg)
+    params = VehicleParams() if params is None else params
     root = jax.random.key(seed)
     shards, dropped, table = [], [], None
     n_written = 0

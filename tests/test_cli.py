@@ -1,0 +1,87 @@
+"""Command line: one-line errors with exit code 2, atomic outputs, real runs."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from jax4wis import cli
+
+
+def _run(capsys, *argv):
+    code = cli.main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["open-loop", "--manoeuvre", "slalom"], "valid: step, ramp, sine-dwell"),
+    (["open-loop", "--manoeuvre", "step", "--speed-kmh", "0"], "speed must be > 0"),
+    (["open-loop", "--manoeuvre", "step", "--speed-kmh", "-10"], "speed must be > 0"),
+    (["open-loop", "--manoeuvre", "step", "--seconds", "0"], "duration must be > 0"),
+    (["open-loop", "--manoeuvre", "step", "--mu", "0"], "friction must be in (0, 1.5]"),
+    (["open-loop", "--manoeuvre", "step", "--mu", "1.6"], "friction must be in (0, 1.5]"),
+    (["open-loop", "--manoeuvre", "step", "--patch", "0.2,50,10"], "X1 must be beyond"),
+    (["generate", "--scenarios", "0", "--seconds", "1"], "must be >= 1"),
+    (["generate", "--scenarios", "2", "--seconds", "-1"], "duration must be > 0"),
+    (["generate", "--scenarios", "2", "--seconds", "1", "--rate-hz", "300"], "divide"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, argv, needle):
+    out = tmp_path / "out"
+    code, stdout, err = _run(capsys, *argv, "--out", str(out))
+    assert code == 2
+    assert needle in err and len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err and not out.exists()
+
+
+def test_output_folder_with_data_is_refused_unless_overwrite(capsys, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("precious")
+    argv = ["generate", "--scenarios", "2", "--seconds", "0.5", "--rate-hz", "100",
+            "--no-progress", "--chunk", "4", "--out", str(out)]
+    code, _, err = _run(capsys, *argv)
+    assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1
+    assert (out / "keep.txt").read_text() == "precious"
+    code, stdout, _ = _run(capsys, *argv, "--overwrite")
+    assert code == 0 and "2 scenarios" in stdout
+    assert not (out / "keep.txt").exists()
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["scenarios_written"] == 2
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(".tmp")]
+
+
+def test_failure_midway_leaves_no_output(capsys, tmp_path, monkeypatch):
+    from jax4wis import plots
+
+    def broken(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(plots, "open_loop", broken)
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError, match="disk full"):
+        cli.main(["open-loop", "--manoeuvre", "step", "--seconds", "0.5", "--out", str(out)])
+    assert not out.exists() and os.listdir(tmp_path) == []
+
+
+def test_open_loop_writes_trajectory_and_plots(capsys, tmp_path):
+    out = tmp_path / "ol"
+    code, stdout, _ = _run(capsys, "open-loop", "--manoeuvre", "single-lane-change",
+                           "--speed-kmh", "80", "--mu", "0.85", "--seconds", "4",
+                           "--patch", "0.2,30,60", "--out", str(out))
+    assert code == 0, stdout
+    assert {"trajectory.npz", "overview.png", "wheels.png", "path.png", "config.json"} <= set(
+        os.listdir(out))
+    tr = np.load(out / "trajectory.npz")
+    assert tr["t_s"].shape == (400,) and tr["out_fy"].shape == (400, 4)
+    assert np.abs(tr["state_y"]).max() > 0.5  # it changed lane
+    mu = tr["out_mu"]
+    assert mu.min() < 0.21 and mu.max() > 0.84  # it drove over the patch
+
+
+def test_help_explains_itself(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["generate", "--help"])
+    assert e.value.code == 0
+    assert "Same seed, same bytes" in capsys.readouterr().out

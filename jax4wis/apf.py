@@ -1,0 +1,100 @@
+"""Artificial potential field planner (paper eq. 2-12).
+
+Total potential over the road plane (eq. 8),
+
+    P_T(X, Y) = P_o + P_l + P_r + P_v
+    P_o = A_o exp(-(X - X_obs)^2 / (2 sx^2) - (Y - Y_obs)^2 / (2 sy^2))     obstacle (4)
+    P_l = A_l exp(-(Y - Y_c)^2 / (2 sl^2))                                   lane marking (5)
+    P_r = A_r (1 / (Y - Y_right)^2 + 1 / (Y - Y_left)^2)                     road edges (6)
+    P_v = g_v (v_x - v_d) X                                                   velocity (7)
+
+the force is F = -grad P_T (``jax.grad``, eq. 9-10), the heading phi = atan2(F_Y, F_X)
+(eq. 11, the same angle for F_X > 0 and, with the branch of eq. 11, for F_X <= 0), and
+the local path integrates eq. 12 forward along that heading at the current speed (the
+reference assumes no side-slip, v_y = 0). Default scene: a straight two-lane road with
+3.5 m lanes; the ego lane is centred on Y = 0, the road edges at -1.75 m and 5.25 m; one
+obstacle in the ego lane ahead. We read eq. 5's lane field with Y_c at the ego lane's
+centre and A_l < 0 (a valley), which brings the path back to the lane after the
+obstacle; eq. 6's barrier keeps it on the road, and its asymmetry (the right edge is
+nearer) makes the path pass the obstacle on the left. The constants were chosen (by a
+scan over A_o, A_l, sigma_x) so the reference at 80 km/h peaks about 1.8 m left of the
+lane centre (1.9 m; the paper: 1.8 m), with a peak heading of 8.4 deg, and is back in the
+lane 50 m after the obstacle (DESIGN.md section 5).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+def _f(x):
+    return struct.field(default=x)
+
+
+@struct.dataclass
+class Scene:
+    obstacle_x: jax.Array = _f(60.0)   # [m] obstacle centre X
+    obstacle_y: jax.Array = _f(0.0)    # [m] obstacle centre Y
+    obstacle_length: jax.Array = _f(4.5)  # [m] obstacle box length (for clearance metrics)
+    obstacle_width: jax.Array = _f(1.8)   # [m] obstacle box width
+    lane_y: jax.Array = _f(0.0)        # [m] Y_c, centre of the ego lane
+    edge_right: jax.Array = _f(-1.75)  # [m] right road edge
+    edge_left: jax.Array = _f(5.25)    # [m] left road edge
+    a_obs: jax.Array = _f(0.25)        # [-] A_o, obstacle peak (fields are dimensionless)
+    sigma_x: jax.Array = _f(20.0)      # [m] obstacle field longitudinal spread (~50 m zone)
+    sigma_y: jax.Array = _f(1.0)       # [m] obstacle field lateral spread
+    a_lane: jax.Array = _f(-0.25)      # [-] A_l < 0: a valley that keeps the ego lane
+    sigma_lane: jax.Array = _f(2.0)    # [m] lane field spread
+    a_road: jax.Array = _f(0.01)       # [m^2] A_r, road-edge barrier
+    gamma_v: jax.Array = _f(0.1)       # [s/m^2] slope scale of the velocity field
+    v_desired: jax.Array = _f(25.0)    # [m/s] v_d (> v_x, so the field pulls forward)
+
+
+def potential(scene: Scene, x, y, vx):
+    """P_T at (x, y) [m] for the ego speed vx [m/s] (eq. 8)."""
+    po = scene.a_obs * jnp.exp(-(x - scene.obstacle_x) ** 2 / (2 * scene.sigma_x**2)
+                               - (y - scene.obstacle_y) ** 2 / (2 * scene.sigma_y**2))
+    pl = scene.a_lane * jnp.exp(-(y - scene.lane_y) ** 2 / (2 * scene.sigma_lane**2))
+    pr = scene.a_road * (1.0 / (y - scene.edge_right) ** 2 + 1.0 / (y - scene.edge_left) ** 2)
+    pv = scene.gamma_v * (vx - scene.v_desired) * x
+    return po + pl + pr + pv
+
+
+def force(scene: Scene, x, y, vx):
+    """(F_X, F_Y) = -grad P_T (eq. 9-10)."""
+    gx, gy = jax.grad(potential, argnums=(1, 2))(scene, x, y, vx)
+    return -gx, -gy
+
+
+def heading(scene: Scene, x, y, vx):
+    """[rad] reference yaw angle along the force (eq. 11)."""
+    fx, fy = force(scene, x, y, vx)
+    return jnp.arctan2(fy, fx)
+
+
+def local_path(scene: Scene, x0, y0, vx, n: int, dt):
+    """Reference (phi, Y) over the next ``n`` steps of ``dt`` [s] from (x0, y0) (eq. 12).
+
+    Returns:
+      phi: (n,) [rad] reference yaw angles at steps 1..n.
+      y: (n,) [m] reference lateral positions at steps 1..n.
+      x: (n,) [m] their X positions.
+    """
+    vx = jnp.maximum(vx, 0.1)
+
+    def body(c, _):
+        x, y = c
+        phi = heading(scene, x, y, vx)
+        x, y = x + vx * jnp.cos(phi) * dt, y + vx * jnp.sin(phi) * dt
+        return (x, y), (heading(scene, x, y, vx), y, x)
+
+    _, (phi, y, x) = jax.lax.scan(body, (jnp.asarray(x0), jnp.asarray(y0)), None, length=n)
+    return phi, y, x
+
+
+def global_path(scene: Scene, x0, y0, vx, seconds, dt=0.01):
+    """The whole reference path from the start, for plots and departure metrics."""
+    n = int(round(seconds / dt))
+    return local_path(scene, x0, y0, vx, n, dt)

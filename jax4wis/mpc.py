@@ -1,0 +1,248 @@
+"""Linear time-varying MPC steering all four wheels (paper eq. 23-38).
+
+Control model (eq. 23-26), state x = [vx, vy, r, phi, Y], input u = the four road-wheel
+steer angles, linear tires with Table I's per-tire stiffness (eq. 17-20), estimated
+longitudinal forces Fx_i held over the horizon:
+
+    alpha_i = u_i - (vy + x_i r) / vx,   Fy_i = C_i alpha_i
+    Fx_b,i = Fx_i cos u_i - Fy_i sin u_i,  Fy_b,i = Fx_i sin u_i + Fy_i cos u_i
+    m (d vx/dt - vy r) = sum Fx_b,   m (d vy/dt + vx r) = sum Fy_b
+    Iz dr/dt = sum (x_i Fy_b,i - y_i Fx_b,i),   d phi/dt = r,   dY/dt = vx sin phi + vy cos phi
+
+Choices where the paper is silent or simplified (DESIGN.md section 4): the Y rate is
+the exact eq. 12 form, not eq. 24's f5 = x2; the slip angles use the state vy, whose
+value at the linearisation point is the estimator's v_hat_y; moment arms come from the
+wheel positions; and the linearisation keeps its affine term
+d = dt (f(x0, u0) - A x0 - B u0), which eq. 27-28 drop (without it the prediction of
+vx drifts by the whole longitudinal acceleration).
+
+Linearised with ``jax.jacfwd`` at the current state and previous input (eq. 27),
+Euler-discretised (eq. 28), augmented with the previous input (eq. 29-30) and condensed
+over the horizon (eq. 33): Y_p = F x~ + H dU + E. The QP (eq. 34-38) over
+z = [dU (4 Nu); s_phi; s_Y] has hard bounds on u and du and soft output bounds:
+|phi_k| <= phi_max + s_phi, |Y_k| <= y_max + s_Y, s >= 0, with penalty
+w_s s^2 (quadratic only: a linear term makes BoxOSQP's absolute dual residual
+converge very slowly; an active output bound is then violated by a few percent of
+its dual over w_s, and counted as slack used).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jax4wis import qp, units
+from jax4wis.params import VehicleParams
+
+NX, NU, NY = 5, 4, 2
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+    """Static MPC settings (paper values as defaults).
+
+    Attributes:
+      dt: [s] control period.
+      n_pred, n_ctrl: prediction horizon Np and control horizon Nu.
+      u_max: [rad] |delta_i|; du_max: [rad/s] steer-rate bound (times dt per step).
+      phi_max: [rad] |phi| over the horizon (soft); y_max: [m] |Y| (soft).
+      slack_weight: penalty on the output slacks (after cost scaling by P's mean diagonal).
+      steer_mask: which wheels the MPC steers (FWS: (1, 1, 0, 0)).
+      qp_tol, qp_maxiter: BoxOSQP settings on the equilibrated QP.
+    """
+
+    dt: float = 0.01
+    n_pred: int = 16
+    n_ctrl: int = 4
+    u_max: float = units.deg(21.0)
+    du_max: float = units.deg(90.0)
+    phi_max: float = units.deg(21.0)
+    y_max: float = 5.0
+    slack_weight: float = 1e4
+    steer_mask: tuple = (1.0, 1.0, 1.0, 1.0)
+    qp_tol: float = 1e-4
+    qp_maxiter: int = 4000
+
+    def __post_init__(self):
+        if not 0 < self.n_ctrl <= self.n_pred:
+            raise ValueError(f"need 0 < Nu <= Np, got Nu={self.n_ctrl}, Np={self.n_pred}")
+        for name in ("dt", "u_max", "du_max", "phi_max", "y_max", "slack_weight", "qp_tol"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if len(self.steer_mask) != 4:
+            raise ValueError("steer_mask: needs 4 entries, WHEELS order")
+
+    @property
+    def n_z(self):
+        return NU * self.n_ctrl + 2
+
+
+@struct.dataclass
+class MPCWeights:
+    """Cost weights as arrays (tunable and differentiable without recompiling)."""
+
+    q_phi: jax.Array = struct.field(default=1.0)   # [1/rad^2] yaw-angle error (paper Q = 1)
+    q_y: jax.Array = struct.field(default=1.0)     # [1/m^2] lateral-position error (paper Q = 1)
+    r: jax.Array = struct.field(default=1000.0)    # [1/rad^2] steer increment (paper R = 1000)
+
+
+#: candidate SI-unit weights to compare with the paper's (whose Q = 1, R = 1000 give a
+#: condensed Hessian of almost exactly 2000 I and tiny moves). Not yet checked in closed
+#: loop; with them the steer-rate bound binds and BoxOSQP does not converge (qp.py).
+TUNED = MPCWeights(q_phi=50.0, q_y=50.0, r=1.0)
+
+
+def model(params: VehicleParams, x, u, fx_hat):
+    """dx/dt of the control model. x: (5,), u: (4,) [rad], fx_hat: (4,) [N]."""
+    vx, vy, r, phi, _ = x[0], x[1], x[2], x[3], x[4]
+    vxs = jnp.maximum(vx, 1.0)
+    xw, yw = params.wheel_x, params.wheel_y
+    c = jnp.stack([params.cf, params.cf, params.cr, params.cr])
+    fy = c * (u - (vy + xw * r) / vxs)
+    cu, su = jnp.cos(u), jnp.sin(u)
+    fxb = fx_hat * cu - fy * su
+    fyb = fx_hat * su + fy * cu
+    return jnp.stack([
+        jnp.sum(fxb) / params.mass + vy * r,
+        jnp.sum(fyb) / params.mass - vx * r,
+        jnp.sum(xw * fyb - yw * fxb) / params.iz,
+        r,
+        vx * jnp.sin(phi) + vy * jnp.cos(phi),
+    ])
+
+
+def linearize(params, x0, u0, fx_hat):
+    """Continuous-time A (5, 5), B (5, 4) and f(x0, u0) (5,) by ``jax.jacfwd`` (eq. 27)."""
+    f = lambda x, u: model(params, x, u, fx_hat)  # noqa: E731
+    a, b = jax.jacfwd(f, argnums=(0, 1))(x0, u0)
+    return a, b, f(x0, u0)
+
+
+def discretize(a, b, f0, x0, u0, dt):
+    """Euler (eq. 28) with the affine term: x+ = Ad x + Bd u + d."""
+    ad = jnp.eye(NX, dtype=a.dtype) + dt * a
+    bd = dt * b
+    d = dt * (f0 - a @ x0 - b @ u0)
+    return ad, bd, d
+
+
+def augment(ad, bd, d):
+    """Augmented system (eq. 30) in x~ = [x; u_prev], input du: x~+ = A x~ + B du + e."""
+    z = jnp.zeros((NU, NX), ad.dtype)
+    aa = jnp.block([[ad, bd], [z, jnp.eye(NU, dtype=ad.dtype)]])
+    ba = jnp.concatenate([bd, jnp.eye(NU, dtype=ad.dtype)], axis=0)
+    ea = jnp.concatenate([d, jnp.zeros(NU, ad.dtype)])
+    ca = jnp.zeros((NY, NX + NU), ad.dtype).at[0, 3].set(1.0).at[1, 4].set(1.0)
+    return aa, ba, ea, ca
+
+
+def condense(aa, ba, ea, ca, n_pred, n_ctrl):
+    """Y_p = F x~ + H dU + E over steps 1..Np (eq. 33), outputs stacked [phi_1, Y_1, ...].
+
+    Returns F (2 Np, 9), H (2 Np, 4 Nu), E (2 Np,).
+    Loop invariant: after step j, ``pw`` = A^j and ``gs[i]`` = A^(j-1-i) B.
+    """
+    nxa = aa.shape[0]
+    pw = jnp.eye(nxa, dtype=aa.dtype)
+    e_acc = jnp.zeros(nxa, aa.dtype)
+    gs = []
+    f_rows, h_rows, e_rows = [], [], []
+    for j in range(1, n_pred + 1):
+        gs = [aa @ g for g in gs] + [ba]          # A^(j-1-i) B for i = 0..j-1
+        e_acc = aa @ e_acc + ea                   # sum_i A^(j-1-i) e
+        pw = aa @ pw
+        f_rows.append(ca @ pw)
+        blocks = [ca @ gs[i] if i < j else jnp.zeros((NY, NU), aa.dtype) for i in range(n_ctrl)]
+        # moves beyond Nu are zero; gs[i] for i >= Nu do not enter
+        h_rows.append(jnp.concatenate(blocks, axis=1))
+        e_rows.append(ca @ e_acc)
+    return jnp.concatenate(f_rows, 0), jnp.concatenate(h_rows, 0), jnp.concatenate(e_rows, 0)
+
+
+def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_prev):
+    """Dense QP of eq. 34-38 with soft output bounds.
+
+    Args:
+      f_mat, h_mat, e_vec: condensed prediction.
+      xa0: (9,) augmented initial state [x; u_prev].
+      ref: (2 Np,) stacked reference [phi_1, Y_1, ...].
+      u_prev: (4,) [rad] previous steer.
+    Returns:
+      P (nz, nz), q (nz,), A (m, nz), l (m,), u (m,), x_scale (nz,)
+    """
+    nu, npred = NU * cfg.n_ctrl, cfg.n_pred
+    dt = cfg.dt
+    free = f_mat @ xa0 + e_vec   # outputs with no moves
+    qdiag = jnp.tile(jnp.stack([w.q_phi, w.q_y]), npred)
+    mask = jnp.tile(jnp.asarray(cfg.steer_mask, h_mat.dtype), cfg.n_ctrl)
+    hm = h_mat * mask[None, :]
+    p_u = 2.0 * (hm.T @ (qdiag[:, None] * hm) + w.r * jnp.eye(nu))
+    q_u = -2.0 * hm.T @ (qdiag * (ref - free))
+    ws = cfg.slack_weight * jnp.mean(jnp.diag(p_u))
+    p = jnp.zeros((nu + 2, nu + 2), h_mat.dtype).at[:nu, :nu].set(p_u)
+    p = p.at[nu, nu].set(ws).at[nu + 1, nu + 1].set(ws)
+    q = jnp.concatenate([q_u, jnp.zeros(2, h_mat.dtype)])
+    # input magnitude: u_k = u_prev + sum_{i<=k} du_i, k < Nu
+    tri = jnp.kron(jnp.tril(jnp.ones((cfg.n_ctrl, cfg.n_ctrl))), jnp.eye(NU)) * mask[None, :]
+    z2 = jnp.zeros((nu, 2), h_mat.dtype)
+    a_u = jnp.concatenate([tri, z2], 1)
+    up = jnp.tile(u_prev, cfg.n_ctrl)
+    lim = jnp.where(mask > 0, cfg.u_max, jnp.inf)
+    l_u, u_u = -lim - up, lim - up
+    # increments (masked wheels are pinned to 0)
+    a_d = jnp.concatenate([jnp.eye(nu), z2], 1)
+    dmax = cfg.du_max * dt * mask
+    # soft outputs: rows y - s <= ymax and y + s >= -ymax
+    sel = jnp.tile(jnp.eye(2, dtype=h_mat.dtype), (npred, 1))            # (2Np, 2)
+    ymax = jnp.tile(jnp.asarray([cfg.phi_max, cfg.y_max], h_mat.dtype), npred)
+    a_hi = jnp.concatenate([hm, -sel], 1)
+    a_lo = jnp.concatenate([hm, sel], 1)
+    inf = jnp.full_like(ymax, jnp.inf)
+    a_s = jnp.concatenate([jnp.zeros((2, nu), h_mat.dtype), jnp.eye(2, dtype=h_mat.dtype)], 1)
+    a = jnp.concatenate([a_u, a_d, a_hi, a_lo, a_s], 0)
+    lo = jnp.concatenate([l_u, -dmax, -inf, -ymax - free, jnp.zeros(2, h_mat.dtype)])
+    hi = jnp.concatenate([u_u, dmax, ymax - free, inf, jnp.full((2,), jnp.inf, h_mat.dtype)])
+    # equilibration: moves by their rate limit, slacks so their scaled curvature
+    # equals the moves' (else the slack weight dominates the cost scaling)
+    s_scale = cfg.du_max * dt * jnp.sqrt(jnp.mean(jnp.diag(p_u)) / ws)
+    x_scale = jnp.concatenate([jnp.full((nu,), cfg.du_max * dt, h_mat.dtype),
+                               jnp.full((2,), s_scale, h_mat.dtype)])
+    return p, q, a, lo, hi, x_scale
+
+
+def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_hat, ref,
+         warm=None):
+    """One MPC step.
+
+    Args:
+      x0: (5,) [vx, v_hat_y, r, phi, Y] current (estimated) state.
+      u_prev: (4,) [rad] steer applied in the last period.
+      fx_hat: (4,) [N] estimated longitudinal tire forces.
+      ref: (2 Np,) [rad, m] stacked reference [phi_1, Y_1, ..., phi_Np, Y_Np].
+      warm: previous step's QPResult, shifted by one move (see ``shift``), or None.
+    Returns:
+      (u (4,) [rad] new steer command, QPResult). A QP that did not converge holds
+      ``u_prev`` (the caller counts ``result.status != SOLVED``).
+    """
+    a, b, f0 = linearize(params, x0, u_prev, fx_hat)
+    ad, bd, d = discretize(a, b, f0, x0, u_prev, cfg.dt)
+    f_mat, h_mat, e_vec = condense(*augment(ad, bd, d), cfg.n_pred, cfg.n_ctrl)
+    xa0 = jnp.concatenate([x0, u_prev])
+    p, q, am, lo, hi, xs = build_qp(cfg, w, f_mat, h_mat, e_vec, xa0, ref, u_prev)
+    slack = jnp.arange(cfg.n_z) >= NU * cfg.n_ctrl
+    res = qp.solve(p, q, am, lo, hi, x_scale=xs, warm=warm, tol=cfg.qp_tol,
+                   maxiter=cfg.qp_maxiter, zero_free=slack)
+    du0 = res.z[:NU]
+    u = jnp.where(res.status == qp.SOLVED, u_prev + du0, u_prev)
+    return u, res
+
+
+def shift(cfg: MPCConfig, res):
+    """Warm start for the next step: moves shifted by one, last move repeated as zero."""
+    nu = NU * cfg.n_ctrl
+    moves = res.z[:nu].reshape(cfg.n_ctrl, NU)
+    moves = jnp.concatenate([moves[1:], jnp.zeros((1, NU), moves.dtype)], 0).reshape(-1)
+    return res._replace(z=jnp.concatenate([moves, res.z[nu:]]))

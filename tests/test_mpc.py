@@ -1,0 +1,89 @@
+"""LTV-MPC pieces: linearisation, condensation, and the QP against OSQP (C)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import osqp
+import pytest
+import scipy.sparse as sp
+
+from jax4wis import apf, mpc, qp
+from jax4wis.params import VehicleParams
+
+P = VehicleParams()
+CFG = mpc.MPCConfig()
+FIRST_MOVE_TOL_DEG = 1e-3  # the issue's accuracy target for the first move
+
+
+def _point(seed):
+    rng = np.random.default_rng(seed)
+    x0 = jnp.array([22.2 + rng.normal(), 0.3 * rng.normal(), 0.1 * rng.normal(),
+                    0.05 * rng.normal(), 2.0 * rng.normal()])
+    return x0, jnp.asarray(0.05 * rng.normal(size=4)), jnp.asarray(100 * rng.normal(size=4))
+
+
+def test_linearisation_matches_finite_differences():
+    with jax.enable_x64(True):
+        x0, u0, fx = _point(0)
+        a, b, f0 = mpc.linearize(P, x0, u0, fx)
+        h = 1e-6
+        f = lambda x, u: np.asarray(mpc.model(P, x, u, fx))  # noqa: E731
+        fd_a = np.stack([(f(x0 + h * e, u0) - f(x0 - h * e, u0)) / (2 * h)
+                         for e in np.eye(5)], 1)
+        fd_b = np.stack([(f(x0, u0 + h * e) - f(x0, u0 - h * e)) / (2 * h)
+                         for e in np.eye(4)], 1)
+        np.testing.assert_allclose(np.asarray(a), fd_a, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(b), fd_b, rtol=1e-6, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(f0), f(x0, u0), rtol=1e-12)
+
+
+def test_condensed_prediction_equals_a_step_by_step_rollout():
+    with jax.enable_x64(True):
+        x0, u0, fx = _point(1)
+        a, b, f0 = mpc.linearize(P, x0, u0, fx)
+        aa, ba, ea, ca = mpc.augment(*mpc.discretize(a, b, f0, x0, u0, CFG.dt))
+        f_mat, h_mat, e_vec = mpc.condense(aa, ba, ea, ca, CFG.n_pred, CFG.n_ctrl)
+        du = jnp.asarray(np.random.default_rng(2).normal(size=4 * CFG.n_ctrl) * 0.003)
+        xa = jnp.concatenate([x0, u0])
+        ys = []
+        for j in range(CFG.n_pred):
+            move = du[4 * j:4 * j + 4] if j < CFG.n_ctrl else jnp.zeros(4)
+            xa = aa @ xa + ba @ move + ea
+            ys.append(ca @ xa)
+        np.testing.assert_allclose(np.asarray(f_mat @ jnp.concatenate([x0, u0]) + h_mat @ du
+                                              + e_vec), np.concatenate(ys), rtol=1e-12,
+                                   atol=1e-12)
+        # and the linear model's first step is the nonlinear model's Euler step
+        x1 = (aa @ jnp.concatenate([x0, u0]) + ea)[:5]
+        np.testing.assert_allclose(np.asarray(x1), np.asarray(x0 + CFG.dt * f0), rtol=1e-12)
+
+
+def _osqp(p, q, a, lo, hi):
+    m = osqp.OSQP()
+    m.setup(sp.csc_matrix(np.triu(p)), q, sp.csc_matrix(a), np.maximum(lo, -1e30),
+            np.minimum(hi, 1e30), eps_abs=1e-10, eps_rel=1e-10, max_iter=200000,
+            polishing=True, verbose=False)
+    r = m.solve()
+    assert r.info.status == "solved"
+    return r.x
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_paper_weight_qp_matches_osqp(seed):
+    """Real MPC QPs of the paper scenario (paper weights) against OSQP to 1e-3 deg."""
+    x0, u0, fx = _point(seed)
+    phi, y, _ = apf.local_path(apf.Scene(), 20.0 + 10.0 * seed, float(x0[4]), x0[0], 16, 0.01)
+    ref = jnp.stack([phi, y], 1).reshape(-1)
+    a, b, f0 = mpc.linearize(P, x0, u0, fx)
+    f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(a, b, f0, x0, u0, CFG.dt)),
+                                       CFG.n_pred, CFG.n_ctrl)
+    pm, q, am, lo, hi, xs = mpc.build_qp(CFG, mpc.MPCWeights(), f_mat, h_mat, e_vec,
+                                         jnp.concatenate([x0, u0]), ref, u0)
+    res = jax.jit(qp.solve)(pm, q, am, lo, hi, x_scale=xs,
+                            zero_free=jnp.arange(CFG.n_z) >= 4 * CFG.n_ctrl)
+    ref_z = _osqp(*[np.asarray(v, np.float64) for v in (pm, q, am, lo, hi)])
+    assert int(res.status) == qp.SOLVED
+    err = np.rad2deg(np.max(np.abs(np.asarray(res.z[:4], np.float64) - ref_z[:4])))
+    assert err < FIRST_MOVE_TOL_DEG, err
+    az = np.asarray(am, np.float64) @ np.asarray(res.z, np.float64)
+    assert np.all(az >= np.asarray(lo) - 1e-6) and np.all(az <= np.asarray(hi) + 1e-6)

@@ -1,0 +1,65 @@
+"""DYC: the torque split, load estimate and desired yaw rate."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from conftest import N_STEPS, simulate
+
+from jax4wis import dyc, units, vehicle
+from jax4wis.params import RoadParams, VehicleParams
+
+P = VehicleParams()
+CFG = dyc.DYCConfig()
+
+
+def test_torque_split_reproduces_the_requested_yaw_moment_at_any_steer():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        delta = jnp.asarray(rng.uniform(-units.deg(21), units.deg(21), 4))
+        fz = jnp.asarray(rng.uniform(2000, 6000, 4))
+        mz = float(rng.uniform(-3000, 3000))
+        t = dyc.torque_split(CFG, P, mz, delta, fz)
+        got = float(dyc.yaw_moment_of_forces(P, t / P.r_eff, delta))
+        np.testing.assert_allclose(got, mz, rtol=1e-5, atol=1e-3)
+        # heavier wheels get the larger share of the force
+        share = np.abs(np.asarray(t) * np.abs(np.asarray(
+            P.wheel_x * jnp.sin(delta) - P.wheel_y * jnp.cos(delta))))
+        np.testing.assert_allclose(share / share.sum(), np.asarray(fz / fz.sum()), rtol=1e-5)
+
+
+def test_positive_yaw_moment_request_turns_the_car_left():
+    v = units.kmh(80.0)
+    ff = float(P.f_rr * P.mass * P.g * P.r_eff / 4)
+    split = dyc.torque_split(CFG, P, 1500.0, jnp.zeros(4), P.fz_static)
+    cmds = vehicle.Command(jnp.zeros((N_STEPS, 4)), jnp.broadcast_to(split + ff, (N_STEPS, 4)))
+    _, (st, _) = simulate(P, RoadParams.uniform(0.85), vehicle.initial_state(P, v), cmds)
+    assert float(st.r[-1]) > 0.01 and float(st.y[-1]) > 0.5 and float(st.psi[-1]) > 0.0
+
+
+def test_quasi_static_loads_balance_forces_and_moments():
+    for ax, ay in ((0.0, 0.0), (-4.0, 0.0), (0.0, 6.0), (2.0, -5.0)):
+        fz = np.asarray(dyc.quasi_static_loads(P, ax, ay), np.float64)
+        m, g, h = float(P.mass), float(P.g), float(P.h_cg)
+        np.testing.assert_allclose(fz.sum(), m * g, rtol=1e-6)
+        # pitch: loads' moment about the CG balances the inertial force at CG height
+        lf, lr = float(P.lf), float(P.lr)
+        np.testing.assert_allclose(lf * fz[:2].sum() - lr * fz[2:].sum(), -m * ax * h,
+                                   rtol=1e-5, atol=1e-2)
+        # roll: right wheels gain in a left turn, by m ay h / track in total
+        tw = float(P.track)
+        np.testing.assert_allclose(0.5 * tw * (fz[1] + fz[3] - fz[0] - fz[2]), m * ay * h,
+                                   rtol=1e-5, atol=1e-2)
+    np.testing.assert_allclose(np.asarray(dyc.quasi_static_loads(P, 0.0, 0.0)),
+                               np.asarray(P.fz_static), rtol=1e-6)
+
+
+def test_desired_yaw_rate_lags_the_bicycle_model_and_is_friction_bounded():
+    v, delta = units.kmh(80.0), jnp.full(4, units.deg(1.0))
+    step = jax.jit(lambda r_t, mu: dyc.desired_yaw_rate(CFG, P, r_t, v, delta, mu, 0.01))
+    r_t = 0.0
+    for _ in range(200):
+        r_t, r_des = step(r_t, 0.85)
+    np.testing.assert_allclose(float(r_t), float(dyc.bicycle_yaw_rate(P, v, units.deg(1.0))),
+                               rtol=1e-4)
+    _, r_low = step(r_t, 0.2)
+    np.testing.assert_allclose(float(r_low), 0.85 * 0.2 * units.G / v, rtol=1e-6)

@@ -28,36 +28,27 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def _positive(name):
+def _number(kind, what, ok, rule):
+    """An argparse type: ``kind`` (float or int) of ``what`` passing ``ok``, else ``rule``."""
     def parse(s):
         try:
-            v = float(s)
+            v = kind(s)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {s!r}") from None
-        if not v > 0 or v != v or v == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {s}")
+            raise argparse.ArgumentTypeError(
+                f"{what} must be {'an integer' if kind is int else 'a number'}, got {s!r}"
+            ) from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"{what} must be {rule}, got {s}")
         return v
     return parse
 
 
-def _friction(s):
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"friction must be a number, got {s!r}") from None
-    if not 0.0 < v <= 1.5:
-        raise argparse.ArgumentTypeError(f"friction must be in (0, 1.5], got {s}")
-    return v
+def _positive(what):
+    return _number(float, what, lambda v: 0 < v < float("inf"), "> 0")
 
 
-def _count(s):
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {s}")
-    return v
+_friction = _number(float, "friction", lambda v: 0.0 < v <= 1.5, "in (0, 1.5]")
+_count = _number(int, "count", lambda v: v >= 1, ">= 1")
 
 
 def _manoeuvre(s):

@@ -48,6 +48,7 @@ def _positive(what):
 
 
 _friction = _number(float, "friction", lambda v: 0.0 < v <= 1.5, "in (0, 1.5]")
+_finite = _number(float, "value", lambda v: abs(v) < float("inf"), "finite")
 _count = _number(int, "count", lambda v: v >= 1, ">= 1")
 
 
@@ -116,15 +117,15 @@ def _build_parser():
                    help="a full-width friction patch MU from X0 to X1 [m], e.g. 0.2,60,120")
     o.add_argument("--seconds", type=_positive("duration"), default=10.0,
                    help="duration [s] (default 10)")
-    o.add_argument("--amplitude-deg", type=float, default=None,
+    o.add_argument("--amplitude-deg", type=_finite, default=None,
                    help="front road-wheel steer amplitude [deg] (default per manoeuvre: "
                    + ", ".join(f"{k} {v[0]}" for k, v in manoeuvres.DEFAULTS.items()) + ")")
     o.add_argument("--period-s", type=_positive("period"), default=None,
                    help="manoeuvre period [s] (default per manoeuvre)")
-    o.add_argument("--start-s", type=float, default=1.0, help="manoeuvre start [s] (default 1)")
-    o.add_argument("--rear-ratio", type=float, default=0.0,
+    o.add_argument("--start-s", type=_finite, default=1.0, help="manoeuvre start [s] (default 1)")
+    o.add_argument("--rear-ratio", type=_finite, default=0.0,
                    help="rear steer as a fraction of front steer (default 0: front steering)")
-    o.add_argument("--torque-amp", type=float, default=0.0,
+    o.add_argument("--torque-amp", type=_finite, default=0.0,
                    help="per-wheel random multisine torque amplitude [N m] (default 0)")
     o.add_argument("--seed", type=int, default=0, help="seed of the random multisines")
     o.add_argument("--out", required=True, help="output folder (created; must be empty)")
@@ -246,6 +247,9 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("jax4wis: interrupted; no output written", file=sys.stderr)
         return 130
+    except RuntimeError as e:  # e.g. a simulation that went non-finite: nothing was written
+        print(f"jax4wis: error: {str(e).splitlines()[0]}; no output written", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

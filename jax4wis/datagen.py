@@ -174,10 +174,14 @@ def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
     program serves all) and writes one shard per chunk, so memory stays bounded by
     the chunk size, not the data set size. Non-finite scenarios are not written;
     they are counted and listed (index and seed) in the metadata.
+    ``metadata.json`` is written last: a folder without it is an interrupted run
+    (the CLI writes into a temporary folder and renames it only when complete).
     Returns the metadata dict.
     """
     from tqdm import tqdm
 
+    if not os.path.isdir(out_dir) or os.listdir(out_dir):
+        raise ValueError(f"out_dir: must be an existing empty folder, got {out_dir!r}")
     if n_scenarios < 1:
         raise ValueError(f"scenarios: must be >= 1, got {n_scenarios}")
     if not seconds > 0:
@@ -261,6 +265,8 @@ class WindowLoader:
         t = self.meta["samples_per_scenario"]
         if not 1 <= window <= t:
             raise ValueError(f"window must be in [1, {t}] samples, got {window}")
+        if stride is not None and stride < 1:
+            raise ValueError(f"stride must be >= 1 sample, got {stride}")
         self.window, self.stride = window, stride or window
         self.batch_size, self.shuffle, self.seed, self.drop_last = (
             batch_size, shuffle, seed, drop_last)

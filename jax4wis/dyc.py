@@ -13,9 +13,16 @@ estimated lateral forces, with moment arms from the wheel positions (DESIGN.md
 section 1; the printed eq. 44-45 mix signs).
 
 Lower level (eq. 48-49): wheel i's longitudinal force Fx_i has the yaw-moment arm
-a_i = x_i sin delta_i - y_i cos delta_i; the split Fx_i = (Fz_i / sum Fz) Mz / a_i gives
-sum a_i Fx_i = Mz at any steer angles, weighted by the normalised quasi-static loads
-(ref. [37]); T_i = R_e Fx_i. Arms smaller than ``arm_min`` are held at that magnitude.
+a_i = x_i sin delta_i - y_i cos delta_i (from the wheel positions). Eq. 49 sets
+Fx_i = w_i Mz / a_i with w_i = Fz_i / sum Fz (normalised quasi-static loads, ref. [37]),
+which divides by zero where a steered rear wheel's arm crosses zero (near 27 deg, inside
+the actuator's 30 deg). We use the load-weighted least-norm split
+
+    Fx_i = w_i a_i Mz / sum_j w_j a_j^2,
+
+which gives sum a_i Fx_i = Mz exactly at any steer angles, is continuous, puts no
+force where a force makes no yaw moment, and equals eq. 49 whenever the four arms have
+the same magnitude (e.g. straight wheels: a_i = -+t_w/2). T_i = R_e Fx_i.
 """
 
 from __future__ import annotations
@@ -24,7 +31,6 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from jax4wis import units
 from jax4wis.params import VehicleParams
 
 MU_MODES = ("nominal", "estimated", "oracle")
@@ -38,8 +44,7 @@ class DYCConfig:
       tau_r: [s] desired-yaw-rate lag time constant.
       mu_mode: friction the r_des bound uses: "nominal" (mu_nominal), "estimated", "oracle".
       mu_nominal: [-] the nominal friction.
-      arm_min: [m] smallest yaw-moment arm used in the split.
-    """
+      """
 
     eta: float = 0.01
     k1: float = 2000.0
@@ -48,12 +53,11 @@ class DYCConfig:
     tau_r: float = 0.1
     mu_mode: str = "nominal"
     mu_nominal: float = 0.85
-    arm_min: float = 0.1
 
     def __post_init__(self):
         if self.mu_mode not in MU_MODES:
             raise ValueError(f"mu_mode: one of {MU_MODES}, got {self.mu_mode!r}")
-        for name in ("eta", "k1", "k2", "phi", "tau_r", "mu_nominal", "arm_min"):
+        for name in ("eta", "k1", "k2", "phi", "tau_r", "mu_nominal"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
 
@@ -70,7 +74,7 @@ def desired_yaw_rate(cfg: DYCConfig, params, r_t, vx, delta, mu, dt):
     """Advance the lag state r_t by ``dt`` and return (r_t, r_des) (eq. 40-43)."""
     r_o = bicycle_yaw_rate(params, vx, 0.5 * (delta[0] + delta[1]))
     r_t = r_t + dt * (r_o - r_t) / cfg.tau_r
-    bound = 0.85 * mu * units.G / jnp.maximum(vx, 1.0)
+    bound = 0.85 * mu * params.g / jnp.maximum(vx, 1.0)
     return r_t, jnp.clip(r_t, -bound, bound)
 
 
@@ -100,12 +104,11 @@ def quasi_static_loads(params: VehicleParams, ax, ay):
 
 
 def torque_split(cfg: DYCConfig, params: VehicleParams, mz, delta, fz):
-    """(4,) [N m] wheel torques whose longitudinal forces make yaw moment ``mz`` (eq. 49)."""
+    """(4,) [N m] wheel torques whose longitudinal forces make yaw moment ``mz`` (eq. 49,
+    as the load-weighted least-norm split of the module docstring)."""
     arm = params.wheel_x * jnp.sin(delta) - params.wheel_y * jnp.cos(delta)
-    arm = jnp.where(jnp.abs(arm) < cfg.arm_min, jnp.where(arm < 0, -cfg.arm_min, cfg.arm_min),
-                    arm)
     w = jnp.maximum(fz, 0.0) / jnp.maximum(jnp.sum(jnp.maximum(fz, 0.0)), 1.0)
-    return params.r_eff * w * mz / arm
+    return params.r_eff * w * arm * mz / jnp.sum(w * arm * arm)
 
 
 def yaw_moment_of_forces(params: VehicleParams, fx, delta):

@@ -14,8 +14,9 @@ With tau = t - t0 and A the amplitude, P the period:
   a 0.5 s dwell at -A, then the last quarter period, then 0 (P = 1/0.7 s in the standard).
 * ``single-lane-change``: one period A sin(2 pi tau / P).
 * ``double-lane-change``: one period, a hold of P/2 at 0, one period of opposite sign.
-* ``multisine``: random-phase sum of 6 sines log-spaced between 1/P and 2 Hz, scaled
-  to peak A; each wheel gets its own phases (independent 4WS excitation).
+* ``multisine``: random-phase sum of 6 sines log-spaced between min(1/P, 2 Hz) and
+  2 Hz, scaled to peak A after t0; each wheel gets its own phases (independent left
+  and right steer), the rear wheels' multisines scaled by ``rear_ratio``.
 
 Manoeuvre kinds are integers (index in ``NAMES``) so one compiled program can run a
 batch that mixes them.
@@ -60,13 +61,15 @@ def _sin(tau, period):
     return jnp.sin(2.0 * jnp.pi * tau / period)
 
 
-def _multisine(key, t, f_min, n_out):
-    """(T, n_out) random-phase multisines in [-1, 1] (peak-normalised)."""
+def _multisine(key, t, f_min, n_out, on=None):
+    """(T, n_out) random-phase multisines with peak 1 over the samples where ``on``."""
+    f_min = jnp.minimum(f_min, _F_MAX)
     freqs = jnp.geomspace(1.0, _F_MAX / f_min, _N_SINES) * f_min
-    freqs = jnp.minimum(freqs, _F_MAX)
     phases = jax.random.uniform(key, (n_out, _N_SINES), maxval=2.0 * jnp.pi)
     sig = jnp.sum(jnp.sin(2.0 * jnp.pi * freqs * t[:, None, None] + phases), axis=-1)
-    return sig / jnp.maximum(jnp.max(jnp.abs(sig), axis=0), 1e-6)
+    live = jnp.ones_like(t, bool) if on is None else on
+    peak = jnp.max(jnp.where(live[:, None], jnp.abs(sig), 0.0), axis=0)
+    return sig / jnp.maximum(peak, 1e-6)
 
 
 def front_steer(m: Manoeuvre, t, key):
@@ -87,7 +90,7 @@ def front_steer(m: Manoeuvre, t, key):
         [0.0, a * _sin(tau, per), 0.0, -a * _sin(tau - per - hold, per)], 0.0)
     profiles = jnp.stack([step, ramp, dwell, slc, dlc], axis=0)  # (5, T)
     base = profiles[jnp.minimum(m.kind, 4)]
-    ms = a * _multisine(key, t, 1.0 / per, 4) * on[:, None]
+    ms = a * _multisine(key, t, 1.0 / per, 4, on) * on[:, None]
     return base, ms
 
 

@@ -107,7 +107,8 @@ class TireParams:
     Table I car (5065 N front, 3201 N rear), cornering stiffnesses of Table I's
     Cf = 46235 N/rad and Cr = 31442 N/rad (per tire): two equations, two unknowns.
     With fz0 <= m g / 4 and pdy2 < 0 the sum of the four peak forces never
-    exceeds mu m g (Jensen), so the car's lateral grip is bounded by mu g.
+    exceeds mu m g (Jensen) on a uniform road while no wheel lifts (the plant's loads
+    then sum to m g), so the car's lateral grip is bounded by mu g.
     """
 
     ky_a: jax.Array = _f(71730.0)     # [N/rad] cornering-stiffness scale
@@ -199,6 +200,10 @@ class VehicleParams:
         if m is not None and mu is not None and not getattr(_state, "off", False):
             if not np.all(4 * mu < m):
                 raise ValueError(f"m_unsprung: 4 x {mu} kg must be below mass {m} kg")
+            h, r = _concrete(self.h_cg), _concrete(self.r_unloaded)
+            if h is not None and r is not None and not np.all(m * h - 4 * mu * r > 0):
+                raise ValueError(f"h_cg: {h} m leaves the sprung mass no height above the "
+                                 "ground (h_cg must exceed the unsprung share of r_unloaded)")
 
     # ---- derived quantities (pure, traceable) ----
     @property

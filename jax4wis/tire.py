@@ -11,7 +11,7 @@ Dynamics", ch. 7):
     sigma_x d(kappa)/dt = (omega R_e - v_cx) - v_eff kappa,   v_eff = sqrt(v_cx^2 + v_low^2)
 
 In steady state they equal the kinematic slips (with |v_cx| blended to v_eff, so
-nothing divides by a speed at stand-still; 0.1 % off at 20 m/s). Forces are in the
+nothing divides by a speed at stand-still; 0.13 % off at 20 m/s). Forces are in the
 wheel frame, WHEELS order when batched.
 """
 

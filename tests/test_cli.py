@@ -23,6 +23,9 @@ def _run(capsys, *argv):
     (["open-loop", "--manoeuvre", "step", "--mu", "0"], "friction must be in (0, 1.5]"),
     (["open-loop", "--manoeuvre", "step", "--mu", "1.6"], "friction must be in (0, 1.5]"),
     (["open-loop", "--manoeuvre", "step", "--patch", "0.2,50,10"], "X1 must be beyond"),
+    (["open-loop", "--manoeuvre", "step", "--amplitude-deg", "nan"], "must be finite"),
+    (["open-loop", "--manoeuvre", "step", "--torque-amp", "inf"], "must be finite"),
+    (["open-loop", "--manoeuvre", "step", "--amplitude-deg", "120"], "within +-90 deg"),
     (["generate", "--scenarios", "0", "--seconds", "1"], "must be >= 1"),
     (["generate", "--scenarios", "2", "--seconds", "-1"], "duration must be > 0"),
     (["generate", "--scenarios", "2", "--seconds", "1", "--rate-hz", "300"], "divide"),
@@ -60,8 +63,9 @@ def test_failure_midway_leaves_no_output(capsys, tmp_path, monkeypatch):
 
     monkeypatch.setattr(plots, "open_loop", broken)
     out = tmp_path / "out"
-    with pytest.raises(RuntimeError, match="disk full"):
-        cli.main(["open-loop", "--manoeuvre", "step", "--seconds", "0.5", "--out", str(out)])
+    code, _, err = _run(capsys, "open-loop", "--manoeuvre", "step", "--seconds", "0.5",
+                        "--out", str(out))
+    assert code == 1 and "disk full" in err and len(err.strip().splitlines()) == 1
     assert not out.exists() and os.listdir(tmp_path) == []
 
 

@@ -14,17 +14,24 @@ CFG = dyc.DYCConfig()
 
 def test_torque_split_reproduces_the_requested_yaw_moment_at_any_steer():
     rng = np.random.default_rng(0)
-    for _ in range(50):
-        delta = jnp.asarray(rng.uniform(-units.deg(21), units.deg(21), 4))
+    deltas = [jnp.asarray(rng.uniform(-units.deg(30), units.deg(30), 4)) for _ in range(50)]
+    # a rear arm -lr sin(d) - (t_w / 2) cos(d) crosses zero near -27 deg
+    deltas.append(jnp.asarray([0.1, 0.1, -np.arctan(0.5 * 1.795 / 1.756), 0.0]))
+    for delta in deltas:
         fz = jnp.asarray(rng.uniform(2000, 6000, 4))
         mz = float(rng.uniform(-3000, 3000))
         t = dyc.torque_split(CFG, P, mz, delta, fz)
+        assert np.all(np.isfinite(np.asarray(t)))
         got = float(dyc.yaw_moment_of_forces(P, t / P.r_eff, delta))
         np.testing.assert_allclose(got, mz, rtol=1e-5, atol=1e-3)
-        # heavier wheels get the larger share of the force
-        share = np.abs(np.asarray(t) * np.abs(np.asarray(
-            P.wheel_x * jnp.sin(delta) - P.wheel_y * jnp.cos(delta))))
-        np.testing.assert_allclose(share / share.sum(), np.asarray(fz / fz.sum()), rtol=1e-5)
+
+
+def test_torque_split_is_eq_49_when_the_arms_are_equal():
+    fz = jnp.asarray([5200.0, 4900.0, 3300.0, 3100.0])
+    w = fz / fz.sum()
+    arm = -P.wheel_y  # straight wheels
+    t = dyc.torque_split(CFG, P, 1200.0, jnp.zeros(4), fz)
+    np.testing.assert_allclose(np.asarray(t), np.asarray(w * 1200.0 / arm * P.r_eff), rtol=1e-5)
 
 
 def test_positive_yaw_moment_request_turns_the_car_left():

@@ -149,7 +149,115 @@ def _build_parser():
     g.add_argument("--out", required=True, help="output folder (created; must be empty)")
     g.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c = sub.add_parser("simulate", help="closed-loop path tracking (APF + MPC + DYC)",
+                       description="Closed-loop obstacle avoidance over a low-friction patch: "
+                       "APF reference, LTV-MPC steering (jaxopt), sliding-mode DYC torque "
+                       "vectoring and a speed PI, on the truth plant. Writes results.json "
+                       "(metrics with units in the key names, and the configuration) and PNG "
+                       "figures. With --scenarios N, a batch of random scenarios in one "
+                       "compiled, vmapped program.")
+    c.add_argument("--controller", choices=("fws", "4wis", "4wisd-dyc"), default="4wisd-dyc")
+    c.add_argument("--estimator", choices=("oracle", "none"), default="oracle",
+                   help="tire-force source (ekf and lstm: estimators issue)")
+    c.add_argument("--weights", choices=("paper", "tuned"), default="paper",
+                   help="MPC weights: paper (Q=1, R=1000) or tuned (Q=50, R=1)")
+    c.add_argument("--mu-mode", choices=("nominal", "estimated", "oracle"), default="nominal",
+                   help="friction the DYC's yaw-rate bound uses (default nominal 0.85)")
+    c.add_argument("--speed-kmh", type=_positive("speed"), default=80.0)
+    c.add_argument("--seconds", type=_positive("duration"), default=10.0)
+    c.add_argument("--mu-low", type=_friction, default=0.2, help="patch friction (default 0.2)")
+    c.add_argument("--patch", type=_finite, nargs=2, default=(45.0, 85.0), metavar=("X0", "X1"),
+                   help="patch start and end [m] (default 45 85)")
+    c.add_argument("--obstacle-x", type=_positive("obstacle distance"), default=60.0,
+                   help="obstacle centre X [m] (default 60)")
+    c.add_argument("--scenarios", type=_count, default=None,
+                   help="run N random scenarios instead (mu_low 0.1-0.85, patch start 20-70 m, "
+                   "length 20-60 m, speed 60-100 km/h, obstacle 50-80 m)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the random scenarios")
+    c.add_argument("--out", required=True, help="output folder (created; must be empty)")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     return p
+
+
+def _cmd_simulate(a):
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jax4wis import apf, closed_loop, dyc, metrics, mpc, plots
+    from jax4wis.params import RoadParams, VehicleParams
+
+    if a.patch[1] <= a.patch[0]:
+        raise UsageError(f"--patch: end {a.patch[1]} must be beyond start {a.patch[0]}")
+    params = VehicleParams()
+    weights = mpc.MPCWeights() if a.weights == "paper" else mpc.TUNED
+    cfg = closed_loop.LoopConfig(controller=a.controller, estimator=a.estimator,
+                                 dyc=dyc.DYCConfig(mu_mode=a.mu_mode))
+    n = int(round(a.seconds / cfg.plant.control_dt))
+    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    if a.scenarios is None:
+        specs = [{"mu_low": a.mu_low, "patch_x0_m": a.patch[0], "patch_x1_m": a.patch[1],
+                  "speed_kmh": a.speed_kmh, "obstacle_x_m": a.obstacle_x}]
+    else:
+        rng = np.random.default_rng(a.seed)
+        specs = []
+        for _ in range(a.scenarios):
+            x0 = float(rng.uniform(20, 70))
+            specs.append({"mu_low": float(rng.uniform(0.1, 0.85)), "patch_x0_m": x0,
+                          "patch_x1_m": x0 + float(rng.uniform(20, 60)),
+                          "speed_kmh": float(rng.uniform(60, 100)),
+                          "obstacle_x_m": float(rng.uniform(50, 80))})
+    scen = jax.tree.map(lambda *v: jnp.stack(v), *[closed_loop.Scenario(
+        road=RoadParams.patch(0.85, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
+        scene=apf.Scene(obstacle_x=f(sp["obstacle_x_m"])), speed=f(units.kmh(sp["speed_kmh"])))
+        for sp in specs])
+    with _atomic_dir(a.out, a.overwrite) as tmp:
+        run = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(params, weights, sc, n, cfg)[1]))
+        t0 = time.perf_counter()
+        logs = jax.block_until_ready(run(scen))
+        wall = time.perf_counter() - t0
+        rows = []
+        for i, sp in enumerate(specs):
+            g = jax.tree.map(lambda v: np.asarray(v)[i], logs)
+            sc_i = jax.tree.map(lambda v: v[i], scen)
+            if not all(np.all(np.isfinite(np.asarray(v))) for v in g):
+                raise RuntimeError(f"scenario {i} went non-finite")
+            m = metrics.compute(g, sc_i.scene, float(sc_i.speed), params, cfg.plant.control_dt,
+                                a.seconds)
+            rows.append({"scenario": sp, "metrics": m})
+        config = {"controller": a.controller, "estimator": a.estimator, "weights": a.weights,
+                  "mpc_weights": {k: float(v) for k, v in vars(weights).items()},
+                  "mu_mode": a.mu_mode, "seconds": a.seconds, "seed": a.seed,
+                  "loop": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
+        result = {"config": config, "runs": rows, "wall_s_including_compile": round(wall, 2)}
+        if len(rows) > 1:
+            ms = [r["metrics"] for r in rows]
+            result["summary"] = {
+                "scenarios": len(rows),
+                "collision_rate": float(np.mean([m["collision"] for m in ms])),
+                "left_road_rate": float(np.mean([m["left_road"] for m in ms])),
+                "median_max_departure_m": float(np.median([m["max_departure_m"] for m in ms])),
+                "qp_not_converged_steps_total": int(sum(m["qp_not_converged_steps"] for m in ms)),
+            }
+            plots.sweep(rows, tmp)
+        else:
+            g = {k: np.asarray(v)[0] for k, v in logs._asdict().items()}
+            g["t_s"] = np.arange(1, n + 1) * cfg.plant.control_dt
+            sc0 = jax.tree.map(lambda v: v[0], scen)
+            x_ref, y_ref = metrics.reference_path(sc0.scene, float(sc0.speed), a.seconds)
+            plots.closed_loop(g, sc0.scene, sc0.road, x_ref, y_ref, tmp, title=(
+                f"{a.controller}, {a.estimator} forces, {a.weights} weights, "
+                f"mu 0.85 -> {specs[0]['mu_low']:g} -> 0.85"))
+        with open(os.path.join(tmp, "results.json"), "w") as fh:
+            json.dump(result, fh, indent=1)
+    m = rows[0]["metrics"]
+    print(f"simulate {a.controller}/{a.estimator}: {len(rows)} scenario(s), {n} steps, "
+          f"{wall:.1f} s (compile included); first: max departure {m['max_departure_m']:.2f} m, "
+          f"clearance {m['min_obstacle_clearance_m']:.2f} m, left road {m['left_road']}, "
+          f"QP not converged {m['qp_not_converged_steps']} -> {a.out}")
+    return 0
 
 
 def _cmd_open_loop(a):
@@ -237,7 +345,8 @@ def main(argv=None):
     parser = _build_parser()
     try:
         a = parser.parse_args(argv)
-        return {"open-loop": _cmd_open_loop, "generate": _cmd_generate}[a.command](a)
+        return {"open-loop": _cmd_open_loop, "generate": _cmd_generate,
+                "simulate": _cmd_simulate}[a.command](a)
     except UsageError as e:
         msg = str(e)
         if not msg.startswith("jax4wis"):

@@ -18,12 +18,10 @@ vx drifts by the whole longitudinal acceleration).
 
 Linearised with ``jax.jacfwd`` at the current state and previous input (eq. 27),
 Euler-discretised (eq. 28), augmented with the previous input (eq. 29-30) and condensed
-over the horizon (eq. 33): Y_p = F x~ + H dU + E. The QP (eq. 34-38) over
-z = [dU (4 Nu); s_phi; s_Y] has hard bounds on u and du and soft output bounds:
-|phi_k| <= phi_max + s_phi, |Y_k| <= y_max + s_Y, s >= 0, with penalty
-w_s s^2 (quadratic only: a linear term makes BoxOSQP's absolute dual residual
-converge very slowly; an active output bound is then violated by a few percent of
-its dual over w_s, and counted as slack used).
+over the horizon (eq. 33): Y_p = F x~ + H dU + E. The QP (eq. 34-38) over z = dU has
+hard bounds on u and du; the output bounds |phi_k| <= phi_max, |Y_k| <= y_max are soft,
+as quadratic penalties on the rows that would violate them (``solve_soft``), so the QP
+is never infeasible.
 """
 
 from __future__ import annotations
@@ -49,7 +47,8 @@ class MPCConfig:
       n_pred, n_ctrl: prediction horizon Np and control horizon Nu.
       u_max: [rad] |delta_i|; du_max: [rad/s] steer-rate bound (times dt per step).
       phi_max: [rad] |phi| over the horizon (soft); y_max: [m] |Y| (soft).
-      slack_weight: penalty on the output slacks (after cost scaling by P's mean diagonal).
+      slack_weight: soft-output penalty relative to P's mean diagonal.
+      soft_iters: penalty active-set passes for the soft output bounds.
       steer_mask: which wheels the MPC steers (FWS: (1, 1, 0, 0)).
       qp_tol, qp_maxiter: BoxOSQP settings on the equilibrated QP.
     """
@@ -61,7 +60,8 @@ class MPCConfig:
     du_max: float = units.deg(90.0)
     phi_max: float = units.deg(21.0)
     y_max: float = 5.0
-    slack_weight: float = 1e4
+    slack_weight: float = 100.0
+    soft_iters: int = 2
     steer_mask: tuple = (1.0, 1.0, 1.0, 1.0)
     qp_tol: float = 1e-4
     qp_maxiter: int = 4000
@@ -77,7 +77,7 @@ class MPCConfig:
 
     @property
     def n_z(self):
-        return NU * self.n_ctrl + 2
+        return NU * self.n_ctrl
 
 
 @struct.dataclass
@@ -163,7 +163,7 @@ def condense(aa, ba, ea, ca, n_pred, n_ctrl):
 
 
 def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_prev):
-    """Dense QP of eq. 34-38 with soft output bounds.
+    """Dense QP of eq. 34-38 in z = dU, with the hard bounds on u and du as rows.
 
     Args:
       f_mat, h_mat, e_vec: condensed prediction.
@@ -171,46 +171,59 @@ def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_pre
       ref: (2 Np,) stacked reference [phi_1, Y_1, ...].
       u_prev: (4,) [rad] previous steer.
     Returns:
-      P (nz, nz), q (nz,), A (m, nz), l (m,), u (m,), x_scale (nz,)
+      P (nz, nz), q (nz,), A (m, nz), l (m,), u (m,), x_scale (nz,), and the soft output
+      bounds (H_out (k, nz), free_out (k,), y_max_out (k,)): |free_out + H_out z| <= y_max_out
+      for the outputs of steps 2..Np (with Euler discretisation phi_1 and Y_1 do not
+      depend on the moves).
     """
     nu, npred = NU * cfg.n_ctrl, cfg.n_pred
-    dt = cfg.dt
     free = f_mat @ xa0 + e_vec   # outputs with no moves
     qdiag = jnp.tile(jnp.stack([w.q_phi, w.q_y]), npred)
     mask = jnp.tile(jnp.asarray(cfg.steer_mask, h_mat.dtype), cfg.n_ctrl)
     hm = h_mat * mask[None, :]
-    p_u = 2.0 * (hm.T @ (qdiag[:, None] * hm) + w.r * jnp.eye(nu))
-    q_u = -2.0 * hm.T @ (qdiag * (ref - free))
-    ws = cfg.slack_weight * jnp.mean(jnp.diag(p_u))
-    p = jnp.zeros((nu + 2, nu + 2), h_mat.dtype).at[:nu, :nu].set(p_u)
-    p = p.at[nu, nu].set(ws).at[nu + 1, nu + 1].set(ws)
-    q = jnp.concatenate([q_u, jnp.zeros(2, h_mat.dtype)])
+    p = 2.0 * (hm.T @ (qdiag[:, None] * hm) + w.r * jnp.eye(nu, dtype=h_mat.dtype))
+    q = -2.0 * hm.T @ (qdiag * (ref - free))
     # input magnitude: u_k = u_prev + sum_{i<=k} du_i, k < Nu
     tri = jnp.kron(jnp.tril(jnp.ones((cfg.n_ctrl, cfg.n_ctrl))), jnp.eye(NU)) * mask[None, :]
-    z2 = jnp.zeros((nu, 2), h_mat.dtype)
-    a_u = jnp.concatenate([tri, z2], 1)
     up = jnp.tile(u_prev, cfg.n_ctrl)
     lim = jnp.where(mask > 0, cfg.u_max, jnp.inf)
-    l_u, u_u = -lim - up, lim - up
     # increments (masked wheels are pinned to 0)
-    a_d = jnp.concatenate([jnp.eye(nu), z2], 1)
-    dmax = cfg.du_max * dt * mask
-    # soft outputs: rows y - s <= ymax and y + s >= -ymax
-    sel = jnp.tile(jnp.eye(2, dtype=h_mat.dtype), (npred, 1))            # (2Np, 2)
-    ymax = jnp.tile(jnp.asarray([cfg.phi_max, cfg.y_max], h_mat.dtype), npred)
-    a_hi = jnp.concatenate([hm, -sel], 1)
-    a_lo = jnp.concatenate([hm, sel], 1)
-    inf = jnp.full_like(ymax, jnp.inf)
-    a_s = jnp.concatenate([jnp.zeros((2, nu), h_mat.dtype), jnp.eye(2, dtype=h_mat.dtype)], 1)
-    a = jnp.concatenate([a_u, a_d, a_hi, a_lo, a_s], 0)
-    lo = jnp.concatenate([l_u, -dmax, -inf, -ymax - free, jnp.zeros(2, h_mat.dtype)])
-    hi = jnp.concatenate([u_u, dmax, ymax - free, inf, jnp.full((2,), jnp.inf, h_mat.dtype)])
-    # equilibration: moves by their rate limit, slacks so their scaled curvature
-    # equals the moves' (else the slack weight dominates the cost scaling)
-    s_scale = cfg.du_max * dt * jnp.sqrt(jnp.mean(jnp.diag(p_u)) / ws)
-    x_scale = jnp.concatenate([jnp.full((nu,), cfg.du_max * dt, h_mat.dtype),
-                               jnp.full((2,), s_scale, h_mat.dtype)])
-    return p, q, a, lo, hi, x_scale
+    dmax = cfg.du_max * cfg.dt * mask
+    a = jnp.concatenate([tri, jnp.eye(nu, dtype=h_mat.dtype)], 0)
+    lo = jnp.concatenate([-lim - up, -dmax])
+    hi = jnp.concatenate([lim - up, dmax])
+    x_scale = jnp.full((nu,), cfg.du_max * cfg.dt, h_mat.dtype)
+    y_max = jnp.tile(jnp.asarray([cfg.phi_max, cfg.y_max], h_mat.dtype), npred - 1)
+    return p, q, a, lo, hi, x_scale, (hm[2:], free[2:], y_max)
+
+
+def solve_soft(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
+    """Solve the QP with the soft output bounds as exact-at-the-limit quadratic penalties.
+
+    The output bounds are handled by a small active-set loop on penalties rather than by
+    slack rows: BoxOSQP does not converge on the slack formulation (documented in
+    qp.py). First the QP without them; then, ``cfg.soft_iters`` times, every output row
+    that violates its bound (or did before) gets the penalty w_s (y_j - b_j)^2, b_j the
+    bound it crosses, w_s = ``slack_weight`` x mean diag(P), and the QP is solved again.
+    So a QP is never infeasible, and an output bound is kept to within about 1/w_s of
+    the violation the moves cannot avoid.
+    Returns (QPResult, soft_active: bool, any output row penalised).
+    """
+    h_out, free, y_max = soft
+    ws = cfg.slack_weight * jnp.mean(jnp.diag(p))
+    solve = lambda pp, qq, wm: qp.solve(pp, qq, a, lo, hi, x_scale=x_scale, warm=wm,  # noqa
+                                        tol=cfg.qp_tol, maxiter=cfg.qp_maxiter)
+    res = solve(p, q, warm)
+    active = jnp.zeros_like(free, dtype=bool)
+    for _ in range(cfg.soft_iters):
+        y = free + h_out @ res.z
+        active = active | (jnp.abs(y) > y_max)
+        b = jnp.sign(y) * y_max
+        m = active.astype(p.dtype)
+        p2 = p + 2.0 * ws * h_out.T @ (m[:, None] * h_out)
+        q2 = q + 2.0 * ws * h_out.T @ (m * (free - b))
+        res = solve(p2, q2, res)
+    return res, jnp.any(active)
 
 
 def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_hat, ref,
@@ -224,25 +237,22 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
       ref: (2 Np,) [rad, m] stacked reference [phi_1, Y_1, ..., phi_Np, Y_Np].
       warm: previous step's QPResult, shifted by one move (see ``shift``), or None.
     Returns:
-      (u (4,) [rad] new steer command, QPResult). A QP that did not converge holds
-      ``u_prev`` (the caller counts ``result.status != SOLVED``).
+      (u (4,) [rad] new steer command, QPResult, soft_active). A QP that did not converge
+      holds ``u_prev`` (the caller counts ``result.status != SOLVED``); ``soft_active``
+      says an output bound needed its penalty (the "slack used" count).
     """
     a, b, f0 = linearize(params, x0, u_prev, fx_hat)
     ad, bd, d = discretize(a, b, f0, x0, u_prev, cfg.dt)
     f_mat, h_mat, e_vec = condense(*augment(ad, bd, d), cfg.n_pred, cfg.n_ctrl)
     xa0 = jnp.concatenate([x0, u_prev])
-    p, q, am, lo, hi, xs = build_qp(cfg, w, f_mat, h_mat, e_vec, xa0, ref, u_prev)
-    slack = jnp.arange(cfg.n_z) >= NU * cfg.n_ctrl
-    res = qp.solve(p, q, am, lo, hi, x_scale=xs, warm=warm, tol=cfg.qp_tol,
-                   maxiter=cfg.qp_maxiter, zero_free=slack)
-    du0 = res.z[:NU]
-    u = jnp.where(res.status == qp.SOLVED, u_prev + du0, u_prev)
-    return u, res
+    p, q, am, lo, hi, xs, soft = build_qp(cfg, w, f_mat, h_mat, e_vec, xa0, ref, u_prev)
+    res, soft_active = solve_soft(cfg, p, q, am, lo, hi, xs, soft, warm)
+    u = jnp.where(res.status == qp.SOLVED, u_prev + res.z[:NU], u_prev)
+    return u, res, soft_active
 
 
 def shift(cfg: MPCConfig, res):
     """Warm start for the next step: moves shifted by one, last move repeated as zero."""
-    nu = NU * cfg.n_ctrl
-    moves = res.z[:nu].reshape(cfg.n_ctrl, NU)
+    moves = res.z.reshape(cfg.n_ctrl, NU)
     moves = jnp.concatenate([moves[1:], jnp.zeros((1, NU), moves.dtype)], 0).reshape(-1)
-    return res._replace(z=jnp.concatenate([moves, res.z[nu:]]))
+    return res._replace(z=moves)

@@ -76,3 +76,76 @@ def open_loop(a, road, out_dir, title=""):
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, "path.png"), dpi=110)
     plt.close(fig)
+
+
+def closed_loop(g, scene, road, x_ref, y_ref, out_dir, title=""):
+    """Figures of one closed-loop run: path, steer, torques, yaw rate, phase portrait, QP."""
+    plt = _plt()
+    t = g["t_s"]
+    fig, ax = plt.subplots(figsize=(11, 3.8))
+    for k in range(np.size(road.patch_mu)):
+        x0, x1 = float(np.ravel(road.patch_x0)[k]), float(np.ravel(road.patch_x1)[k])
+        ax.axvspan(x0, x1, color="tab:blue", alpha=0.12,
+                   label=f"mu {float(np.ravel(road.patch_mu)[k]):.2f}" if k == 0 else None)
+    ox, oy = float(scene.obstacle_x), float(scene.obstacle_y)
+    ol, ow = float(scene.obstacle_length), float(scene.obstacle_width)
+    ax.add_patch(plt.Rectangle((ox - ol / 2, oy - ow / 2), ol, ow, color="tab:red", alpha=0.6,
+                               label="obstacle"))
+    for e in (float(scene.edge_right), float(scene.edge_left)):
+        ax.axhline(e, color="k", lw=1.5)
+    ax.plot(x_ref, y_ref, "--", color="tab:green", label="APF reference")
+    ax.plot(g["x"], g["y"], color="k", label="car")
+    ax.set(xlabel="X [m]", ylabel="Y [m]", title=title, xlim=(0, max(g["x"].max(), 1.0)))
+    ax.legend(fontsize=8, ncol=4)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "path.png"), dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    ax[0, 0].plot(t, units.to_deg(g["delta"]))
+    ax[0, 0].set(ylabel="steer [deg]", title="road-wheel steer")
+    ax[0, 0].legend(WHEELS, fontsize=8)
+    ax[0, 1].plot(t, g["torque"])
+    ax[0, 1].set(ylabel="torque [N m]", title="in-wheel motor torques")
+    ax[1, 0].plot(t, units.to_deg(g["r"]), label="yaw rate")
+    ax[1, 0].plot(t, units.to_deg(g["r_des"]), "--", label="desired (DYC)")
+    ax[1, 0].set(ylabel="[deg/s]", xlabel="t [s]", title="yaw rate")
+    ax[1, 0].legend(fontsize=8)
+    ax[1, 1].plot(t, g["qp_iterations"], label="ADMM iterations (0: exact)")
+    bad = g["qp_status"] != 1
+    ax[1, 1].plot(t[bad], g["qp_iterations"][bad], "rx", label="not converged (input held)")
+    ax[1, 1].set(xlabel="t [s]", title="MPC QP")
+    ax[1, 1].legend(fontsize=8)
+    for x in ax.flat:
+        x.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "controls.png"), dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5, 4.5))
+    beta = g["beta"]
+    ax.plot(units.to_deg(beta), units.to_deg(np.gradient(beta, t[1] - t[0])))
+    ax.set(xlabel="beta [deg]", ylabel="d beta / dt [deg/s]", title="side-slip phase portrait")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "phase.png"), dpi=110)
+    plt.close(fig)
+
+
+def sweep(rows, out_dir):
+    """Departure and outcome against the low-mu value of a scenario batch."""
+    plt = _plt()
+    mu = np.array([r["scenario"]["mu_low"] for r in rows])
+    dep = np.array([r["metrics"]["max_departure_m"] for r in rows])
+    bad = np.array([r["metrics"]["collision"] or r["metrics"]["left_road"] for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.scatter(mu[~bad], dep[~bad], s=14, label="on road, no collision")
+    ax.scatter(mu[bad], dep[bad], s=14, color="tab:red", label="collision or left road")
+    ax.set(xlabel="low-mu value", ylabel="max departure [m]", yscale="log",
+           title="closed-loop sweep")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "sweep.png"), dpi=110)
+    plt.close(fig)

@@ -16,11 +16,14 @@ what is done about them:
   solution and is returned as SOLVED with zero iterations. Otherwise BoxOSQP runs,
   warm-started from the previous solution when one is given.
 
-Open problem (work in progress, see the closed-loop issue): on MPC QPs whose bounds
-are active (e.g. with ``mpc.TUNED`` weights, where the steer-rate bound binds), BoxOSQP
-with the soft-output rows does not reach its tolerance in 4000 iterations, in float32
-or float64, though its iterate is often within 1e-5 deg of OSQP's; the same QPs
-without the output rows converge in 100-300 iterations. Callers must check ``status``.
+* The cost is scaled by the larger of P's mean diagonal and |q|_inf (as OSQP does):
+  with P's diagonal alone, a large q left the absolute dual residual at float32
+  rounding level and half of the constrained MPC QPs never reported SOLVED although
+  their iterate was within 1e-6 deg of OSQP's.
+* Measured: slack rows for soft output bounds (one slack shared by 30 rows) stall
+  BoxOSQP (no convergence in 4000 iterations, float32 or float64), so the MPC keeps
+  only the u and du rows here and handles soft outputs by penalties (``mpc.solve_soft``).
+Callers must check ``status``.
 """
 
 from __future__ import annotations
@@ -48,8 +51,7 @@ def _feasible(A, l, u, z, tol):
     return jnp.all((az >= l - tol) & (az <= u + tol))
 
 
-def solve(P, q, A, l, u, x_scale=None, warm=None, tol=1e-4, maxiter=4000, feas_tol=1e-6,
-          zero_free=None):
+def solve(P, q, A, l, u, x_scale=None, warm=None, tol=1e-4, maxiter=4000, feas_tol=1e-6):
     """Solve one dense QP (vmap for a batch).
 
     Args:
@@ -62,8 +64,6 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, tol=1e-4, maxiter=4000, feas_t
       maxiter: iteration cap.
       feas_tol: constraint tolerance (equilibrated rows have unit norm) for accepting
         the unconstrained minimiser.
-      zero_free: optional (n,) bool: variables held at 0 in the unconstrained
-        minimiser (e.g. penalised slacks, whose optimum is 0 when no bound is active).
     Returns:
       QPResult.
     """
@@ -72,32 +72,34 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, tol=1e-4, maxiter=4000, feas_t
     # z = d * w: cost in w, then scale the cost and the rows
     Pw = P * d[:, None] * d[None, :]
     qw = q * d
-    c = jnp.mean(jnp.diag(Pw))
+    # cost scaling as OSQP's: by the larger of the curvature and the linear term, so the
+    # absolute dual residual is not dominated by float32 rounding of a large q
+    c = jnp.maximum(jnp.mean(jnp.diag(Pw)), jnp.max(jnp.abs(qw)))
     Pw, qw = Pw / c, qw / c
     Aw = A * d[None, :]
     rn = jnp.maximum(jnp.linalg.norm(Aw, axis=1), 1e-12)
     # one-sided rows: a finite far bound (BoxOSQP's residuals misbehave with inf)
     Aw, lw, uw = Aw / rn[:, None], jnp.maximum(l / rn, -_FAR), jnp.minimum(u / rn, _FAR)
 
-    keep = jnp.ones(n, q.dtype) if zero_free is None else 1.0 - zero_free.astype(q.dtype)
-    p_f = Pw * keep[:, None] * keep[None, :] + jnp.diag(1.0 - keep)
-    w_unc = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(p_f), -qw * keep)
+    w_unc = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(Pw), -qw)
     ok = _feasible(Aw, lw, uw, w_unc, feas_tol)
 
-    solver = BoxOSQP(tol=tol, maxiter=maxiter, eq_qp_solve="lu",
-                     check_primal_dual_infeasability=False, jit=True)
-    if warm is None:
-        w0 = w_unc
-        y0 = jnp.zeros(A.shape[0], q.dtype)
-    else:
-        w0 = warm.z / d
-        y0 = warm.dual
-    init = solver.init_params(w0, (Pw, qw), Aw, (lw, uw))
-    init = init._replace(primal=(w0, jnp.clip(Aw @ w0, lw, uw)), dual_eq=y0)
-    sol, state = solver.run(init, params_obj=(Pw, qw), params_eq=Aw, params_ineq=(lw, uw))
-    w_osqp = sol.primal[0]
-    w = jnp.where(ok, w_unc, w_osqp)
-    status = jnp.where(ok, SOLVED, state.status)
-    iters = jnp.where(ok, 0, state.iter_num)
-    dual = jnp.where(ok, jnp.zeros_like(sol.dual_eq), sol.dual_eq)
-    return QPResult(z=w * d, dual=dual, status=status, iterations=iters, unconstrained=ok)
+    def admm(_):
+        solver = BoxOSQP(tol=tol, maxiter=maxiter, eq_qp_solve="lu",
+                         check_primal_dual_infeasability=False, jit=True)
+        if warm is None:
+            w0, y0 = w_unc, jnp.zeros(A.shape[0], q.dtype)
+        else:
+            w0, y0 = warm.z / d, warm.dual
+        init = solver.init_params(w0, (Pw, qw), Aw, (lw, uw))
+        init = init._replace(primal=(w0, jnp.clip(Aw @ w0, lw, uw)), dual_eq=y0)
+        sol, state = solver.run(init, params_obj=(Pw, qw), params_eq=Aw, params_ineq=(lw, uw))
+        return sol.primal[0], sol.dual_eq, state.status, state.iter_num
+
+    def exact(_):
+        return w_unc, jnp.zeros(A.shape[0], q.dtype), jnp.asarray(SOLVED), jnp.asarray(0)
+
+    # one problem: ADMM only when needed; under vmap this becomes a select of both
+    w, dual, status, iters = jax.lax.cond(ok, exact, admm, None)
+    return QPResult(z=w * d, dual=dual, status=status.astype(jnp.int32),
+                    iterations=iters.astype(jnp.int32), unconstrained=ok)

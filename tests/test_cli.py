@@ -89,3 +89,27 @@ def test_help_explains_itself(capsys):
         cli.main(["generate", "--help"])
     assert e.value.code == 0
     assert "Same seed, same bytes" in capsys.readouterr().out
+
+
+def test_simulate_bad_patch_is_refused(capsys, tmp_path):
+    code, _, err = _run(capsys, "simulate", "--patch", "80", "40", "--out", str(tmp_path / "o"))
+    assert code == 2 and "must be beyond" in err and not (tmp_path / "o").exists()
+    code, _, err = _run(capsys, "simulate", "--controller", "rws", "--out", str(tmp_path / "o"))
+    assert code == 2 and "invalid choice" in err
+
+
+@pytest.mark.parametrize("extra", [[], ["--scenarios", "2"]])
+def test_simulate_writes_results_with_the_design_keys(capsys, tmp_path, extra):
+    out = tmp_path / "sim"
+    code, stdout, _ = _run(capsys, "simulate", "--seconds", "0.5", "--weights", "tuned",
+                           *extra, "--out", str(out))
+    assert code == 0, stdout
+    res = json.loads((out / "results.json").read_text())
+    keys = {"max_departure_m", "departure_ratio", "min_obstacle_clearance_m", "collision",
+            "left_road", "phase_area_rad2_s", "rmse_fx_N", "rmse_fy_N",
+            "qp_not_converged_steps", "slack_active_steps"}
+    assert len(res["runs"]) == (2 if extra else 1)
+    assert keys <= set(res["runs"][0]["metrics"])
+    assert res["config"]["controller"] == "4wisd-dyc"
+    pngs = {"sweep.png"} if extra else {"path.png", "controls.png", "phase.png"}
+    assert pngs <= set(os.listdir(out))

@@ -77,10 +77,9 @@ def test_paper_weight_qp_matches_osqp(seed):
     a, b, f0 = mpc.linearize(P, x0, u0, fx)
     f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(a, b, f0, x0, u0, CFG.dt)),
                                        CFG.n_pred, CFG.n_ctrl)
-    pm, q, am, lo, hi, xs = mpc.build_qp(CFG, mpc.MPCWeights(), f_mat, h_mat, e_vec,
-                                         jnp.concatenate([x0, u0]), ref, u0)
-    res = jax.jit(qp.solve)(pm, q, am, lo, hi, x_scale=xs,
-                            zero_free=jnp.arange(CFG.n_z) >= 4 * CFG.n_ctrl)
+    pm, q, am, lo, hi, xs, _ = mpc.build_qp(CFG, mpc.MPCWeights(), f_mat, h_mat, e_vec,
+                                            jnp.concatenate([x0, u0]), ref, u0)
+    res = jax.jit(qp.solve)(pm, q, am, lo, hi, x_scale=xs)
     ref_z = _osqp(*[np.asarray(v, np.float64) for v in (pm, q, am, lo, hi)])
     assert int(res.status) == qp.SOLVED
     err = np.rad2deg(np.max(np.abs(np.asarray(res.z[:4], np.float64) - ref_z[:4])))

@@ -1,0 +1,90 @@
+"""Closed-loop metrics from a stacked Log (NumPy, host side; DESIGN.md section 7).
+
+Key names carry their units. Geometry simplifications (stated here, once): the car is a
+4.9 m x 1.85 m box around O and the obstacle an axis-aligned box; their clearance
+ignores the car's yaw (below 10 deg in these runs, so the box corners move < 0.4 m).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jax4wis import apf
+from jax4wis.params import WHEELS
+
+CAR_LENGTH = 4.9  # [m] D-class sedan
+CAR_WIDTH = 1.85  # [m]
+
+
+def _cross(a, b):
+    return a[0] * b[1] - a[1] * b[0]
+
+
+def _hull_area(pts):
+    """Area of the convex hull of (N, 2) points (Andrew's monotone chain)."""
+    pts = np.unique(np.asarray(pts, np.float64), axis=0)
+    if len(pts) < 3:
+        return 0.0
+    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]
+
+    def half(points):
+        out = []
+        for p in points:
+            while len(out) >= 2 and _cross(out[-1] - out[-2], p - out[-2]) <= 0:
+                out.pop()
+            out.append(p)
+        return out
+
+    hull = np.array(half(pts)[:-1] + half(pts[::-1])[:-1])
+    x, y = hull[:, 0], hull[:, 1]
+    return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def box_clearance(x, y, ox, oy, o_len, o_wid):
+    """(T,) [m] distance between the car box and the obstacle box (< 0: overlap)."""
+    dx = np.abs(x - ox) - 0.5 * (CAR_LENGTH + o_len)
+    dy = np.abs(y - oy) - 0.5 * (CAR_WIDTH + o_wid)
+    outside = np.hypot(np.maximum(dx, 0.0), np.maximum(dy, 0.0))
+    return np.where((dx > 0) | (dy > 0), outside, np.maximum(dx, dy))
+
+
+def reference_path(scene: apf.Scene, speed, seconds, dt=0.01):
+    """(x_ref, y_ref) of the APF path from the start, long enough for the run."""
+    _, y, x = apf.global_path(scene, 0.0, 0.0, speed, seconds * 1.2, dt)
+    return np.asarray(x, np.float64), np.asarray(y, np.float64)
+
+
+def compute(log, scene: apf.Scene, speed, params, dt, seconds):
+    """Metrics of one closed-loop run (``log`` fields as NumPy arrays, time first)."""
+    g = {k: np.asarray(v, np.float64) for k, v in log._asdict().items()}
+    x_ref, y_ref = reference_path(scene, speed, seconds)
+    dev = g["y"] - np.interp(g["x"], x_ref, y_ref)
+    peak = float(np.max(np.abs(y_ref)))
+    clear = box_clearance(g["x"], g["y"], float(scene.obstacle_x), float(scene.obstacle_y),
+                          float(scene.obstacle_length), float(scene.obstacle_width))
+    xw, yw = np.asarray(params.wheel_x), np.asarray(params.wheel_y)
+    wheel_y = g["y"][:, None] + xw * np.sin(g["psi"])[:, None] + yw * np.cos(g["psi"])[:, None]
+    left = bool(np.any(wheel_y < float(scene.edge_right)) or np.any(wheel_y > float(scene.edge_left)))
+    beta = g["beta"]
+    beta_dot = np.gradient(beta, dt)
+    rmse = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=0))  # noqa: E731  (eq. 57, k = T)
+    rx, ry = rmse(g["fx"], g["fx_hat"]), rmse(g["fy"], g["fy_hat"])
+    steer_rate = np.diff(g["delta"], axis=0) / dt
+    return {
+        "max_departure_m": float(np.max(np.abs(dev))),
+        "departure_ratio": float(np.max(np.abs(dev)) / peak) if peak > 0 else float("nan"),
+        "reference_peak_offset_m": peak,
+        "min_obstacle_clearance_m": float(np.min(clear)),
+        "collision": bool(np.min(clear) < 0.0),
+        "left_road": left,
+        "phase_area_rad2_s": float(_hull_area(np.stack([beta, beta_dot], 1))),
+        "max_abs_beta_deg": float(np.rad2deg(np.max(np.abs(beta)))),
+        "rmse_fx_N": {w: float(v) for w, v in zip(WHEELS, rx)},
+        "rmse_fy_N": {w: float(v) for w, v in zip(WHEELS, ry)},
+        "qp_not_converged_steps": int(np.sum(g["qp_status"] != 1)),
+        "slack_active_steps": int(np.sum(g["soft_active"] > 0)),
+        "qp_mean_iterations": float(np.mean(g["qp_iterations"])),
+        "steer_effort_rms_deg_s": float(np.rad2deg(np.sqrt(np.mean(steer_rate**2)))),
+        "torque_effort_rms_Nm": float(np.sqrt(np.mean(g["torque"] ** 2))),
+        "final_speed_kmh": float(g["vx"][-1] * 3.6),
+    }

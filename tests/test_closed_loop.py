@@ -1,0 +1,78 @@
+"""Closed loop (work in progress): contracts and the metrics it reports."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from jax4wis import apf, closed_loop, metrics, mpc, units
+from jax4wis.params import RoadParams, VehicleParams
+
+P = VehicleParams()
+N = 100  # 1 s at 100 Hz
+
+
+@pytest.fixture(scope="module")
+def straight_runs():
+    """Two runs with the obstacle out of reach: all controllers should just keep lane and speed."""
+    cfg = closed_loop.LoopConfig(controller="4wisd-dyc")
+    scen = closed_loop.Scenario(
+        road=RoadParams.patch(0.85, 0.5, 5.0, 15.0),
+        scene=apf.Scene(obstacle_x=jnp.asarray(1e4)), speed=jnp.asarray(units.kmh(80.0)))
+    batch = jax.tree.map(lambda v: jnp.stack([v, v]), scen)
+    batch = batch.replace(speed=jnp.asarray([units.kmh(60.0), units.kmh(80.0)]))
+    run = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(P, mpc.MPCWeights(), sc, N, cfg)))
+    return batch, run(batch)[1]
+
+
+def test_no_obstacle_keeps_lane_and_speed(straight_runs):
+    batch, log = straight_runs
+    for leaf in log:
+        assert np.all(np.isfinite(np.asarray(leaf, np.float64)))
+    assert np.all(np.asarray(log.qp_status) == 1)
+    # the APF lane equilibrium is 6 cm left of the lane centre (the nearer right road edge
+    # pushes harder); the car follows the reference within 2 cm
+    assert np.max(np.abs(np.asarray(log.y))) < 0.1
+    assert np.max(np.abs(np.asarray(log.y - log.y_ref))) < 0.02
+    np.testing.assert_allclose(np.asarray(log.vx[:, -1]), np.asarray(batch.speed), rtol=0.02)
+
+
+def test_oracle_estimates_are_the_true_forces(straight_runs):
+    _, log = straight_runs
+    np.testing.assert_array_equal(np.asarray(log.fx_hat), np.asarray(log.fx))
+    np.testing.assert_array_equal(np.asarray(log.fy_hat), np.asarray(log.fy))
+
+
+def test_metrics_rederived_from_the_log(straight_runs):
+    batch, log = straight_runs
+    g = jax.tree.map(lambda v: np.asarray(v)[1], log)
+    sc = jax.tree.map(lambda v: v[1], batch)
+    m = metrics.compute(g, sc.scene, float(sc.speed), P, 0.01, 1.0)
+    x_ref, y_ref = metrics.reference_path(sc.scene, float(sc.speed), 1.0)
+    dep = np.max(np.abs(np.asarray(g.y, np.float64) - np.interp(g.x, x_ref, y_ref)))
+    np.testing.assert_allclose(m["max_departure_m"], dep, rtol=1e-12)
+    assert m["rmse_fx_N"]["FL"] == 0.0 and not m["collision"] and not m["left_road"]
+    assert m["qp_not_converged_steps"] == 0
+
+
+def test_hull_area_matches_scipy():
+    pts = np.random.default_rng(0).normal(size=(200, 2))
+    assert metrics._hull_area(pts) == pytest.approx(ConvexHull(pts).volume, rel=1e-12)
+
+
+def test_box_clearance_closed_forms():
+    ox, oy, ol, ow = 60.0, 0.0, 4.5, 1.8
+    half_l, half_w = 0.5 * (metrics.CAR_LENGTH + ol), 0.5 * (metrics.CAR_WIDTH + ow)
+    x = np.array([60.0, 60.0 - half_l - 3.0, 60.0 + half_l + 3.0, 60.0])
+    y = np.array([half_w + 0.5, 0.0, half_w + 4.0, 0.3])
+    np.testing.assert_allclose(metrics.box_clearance(x, y, ox, oy, ol, ow),
+                               [0.5, 3.0, 5.0, 0.3 - half_w])
+
+
+def test_bad_loop_config():
+    with pytest.raises(ValueError, match="controller"):
+        closed_loop.LoopConfig(controller="rws")
+    with pytest.raises(ValueError, match="estimator"):
+        closed_loop.LoopConfig(estimator="kalman")
+    assert closed_loop.LoopConfig(controller="fws").mpc.steer_mask == (1.0, 1.0, 0.0, 0.0)

@@ -8,7 +8,7 @@
    ``closed_loop.simulate`` vmapped over scenarios, at several batch sizes.
 
     python bench/mpc.py                      # writes bench/results/mpc.json
-    python bench/mpc.py --qps 256 --batches 1 64 --loop-seconds 0.5
+    python bench/mpc.py --qps 256 --batches 1 64 --loop-seconds 1
 """
 
 from __future__ import annotations
@@ -129,8 +129,9 @@ def main(argv=None):
     ap.add_argument("--qps", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
-    ap.add_argument("--loop-seconds", type=float, default=1.0,
-                    help="simulated seconds per closed-loop run (default 1: 100 control steps)")
+    ap.add_argument("--loop-seconds", type=float, default=3.0,
+                    help="simulated seconds per closed-loop run (default 3: the approach and "
+                    "the avoidance, which starts near X = 30 m)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "mpc.json"))
     a = ap.parse_args(argv)

@@ -63,8 +63,8 @@ class MPCConfig:
     slack_weight: float = 100.0
     soft_iters: int = 2
     steer_mask: tuple = (1.0, 1.0, 1.0, 1.0)
-    qp_tol: float = 1e-4
-    qp_maxiter: int = 4000
+    qp_tol: float = 1e-5
+    qp_maxiter: int = 500  # converging MPC QPs took <= 301 iterations (1024 sampled, tol 1e-5)
 
     def __post_init__(self):
         if not 0 < self.n_ctrl <= self.n_pred:

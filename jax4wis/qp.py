@@ -20,6 +20,8 @@ what is done about them:
   with P's diagonal alone, a large q left the absolute dual residual at float32
   rounding level and half of the constrained MPC QPs never reported SOLVED although
   their iterate was within 1e-6 deg of OSQP's.
+* tol 1e-5 on the equilibrated problem keeps the first move within 6e-4 deg of OSQP's
+  on 1024 sampled MPC QPs (1e-4 left up to 8e-3 deg).
 * Measured: slack rows for soft output bounds (one slack shared by 30 rows) stall
   BoxOSQP (no convergence in 4000 iterations, float32 or float64), so the MPC keeps
   only the u and du rows here and handles soft outputs by penalties (``mpc.solve_soft``).
@@ -51,7 +53,7 @@ def _feasible(A, l, u, z, tol):
     return jnp.all((az >= l - tol) & (az <= u + tol))
 
 
-def solve(P, q, A, l, u, x_scale=None, warm=None, tol=1e-4, maxiter=4000, feas_tol=1e-6):
+def solve(P, q, A, l, u, x_scale=None, warm=None, tol=1e-5, maxiter=4000, feas_tol=1e-6):
     """Solve one dense QP (vmap for a batch).
 
     Args:
@@ -85,7 +87,9 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, tol=1e-4, maxiter=4000, feas_t
     ok = _feasible(Aw, lw, uw, w_unc, feas_tol)
 
     def admm(_):
-        solver = BoxOSQP(tol=tol, maxiter=maxiter, eq_qp_solve="lu",
+        # "cg" measured 3.3x faster than "lu" under vmap for these 16-variable QPs (LAPACK
+        # calls on tiny batched matrices are slow on CPU) at the same accuracy
+        solver = BoxOSQP(tol=tol, maxiter=maxiter, eq_qp_solve="cg",
                          check_primal_dual_infeasability=False, jit=True)
         if warm is None:
             w0, y0 = w_unc, jnp.zeros(A.shape[0], q.dtype)

@@ -7,7 +7,7 @@ import osqp
 import pytest
 import scipy.sparse as sp
 
-from jax4wis import apf, mpc, qp
+from jax4wis import apf, mpc, qp, units
 from jax4wis.params import VehicleParams
 
 P = VehicleParams()
@@ -86,3 +86,55 @@ def test_paper_weight_qp_matches_osqp(seed):
     assert err < FIRST_MOVE_TOL_DEG, err
     az = np.asarray(am, np.float64) @ np.asarray(res.z, np.float64)
     assert np.all(az >= np.asarray(lo) - 1e-6) and np.all(az <= np.asarray(hi) + 1e-6)
+
+
+def _mpc_qp(seed, weights):
+    x0, u0, fx = _point(seed)
+    u0 = jnp.clip(u0 * 6.0, -0.36, 0.36)  # near the 21 deg limit: magnitude and rate bounds bind
+    phi, y, _ = apf.local_path(apf.Scene(), 30.0 + 4.0 * seed, float(x0[4]) + 1.0, x0[0], 16,
+                               0.01)
+    ref = jnp.stack([phi, y], 1).reshape(-1)
+    a, b, f0 = mpc.linearize(P, x0, u0, fx)
+    f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(a, b, f0, x0, u0, CFG.dt)),
+                                       CFG.n_pred, CFG.n_ctrl)
+    return mpc.build_qp(CFG, weights, f_mat, h_mat, e_vec, jnp.concatenate([x0, u0]), ref,
+                        u0)[:6]
+
+
+def test_constrained_mpc_qps_match_osqp():
+    """Real MPC QPs with active bounds (tuned weights) through BoxOSQP, vs OSQP (C).
+
+    Contract: a QP reported SOLVED is within 1e-3 deg of OSQP and feasible. Not all of
+    these converge within maxiter (measured 9 of 12: BoxOSQP's absolute stopping rule,
+    see qp.py); the closed loop holds the previous steer for those and counts them.
+    """
+    qps = [_mpc_qp(s, mpc.TUNED) for s in range(12)]
+    batch = [jnp.stack(v) for v in zip(*qps)]
+    res = jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5])))(*batch)
+    assert np.sum(~np.asarray(res.unconstrained)) >= 6  # most of them need ADMM
+    solved = np.asarray(res.status) == qp.SOLVED
+    assert solved.sum() >= 6
+    for i, (pm, q, am, lo, hi, _) in enumerate(qps):
+        if not solved[i]:
+            continue
+        ref_z = _osqp(*[np.asarray(v, np.float64) for v in (pm, q, am, lo, hi)])
+        err = np.rad2deg(np.max(np.abs(np.asarray(res.z[i, :4], np.float64) - ref_z[:4])))
+        assert err < FIRST_MOVE_TOL_DEG, (i, err)
+        az = np.asarray(am, np.float64) @ np.asarray(res.z[i], np.float64)
+        tol = 1e-3 * units.deg(1.0)  # rows are in rad: a thousandth of a degree
+        assert np.all(az >= np.asarray(lo) - tol) and np.all(az <= np.asarray(hi) + tol)
+
+
+def test_random_box_qps_match_osqp():
+    rng = np.random.default_rng(5)
+    n, m = 8, 12
+    for _ in range(5):
+        g = rng.normal(size=(n, n))
+        pm = g @ g.T + 0.1 * np.eye(n)
+        q = 5.0 * rng.normal(size=n)
+        am = rng.normal(size=(m, n))
+        lo, hi = -rng.uniform(0.1, 1.0, m), rng.uniform(0.1, 1.0, m)
+        res = jax.jit(qp.solve)(*[jnp.asarray(v, jnp.float32) for v in (pm, q, am, lo, hi)])
+        ref_z = _osqp(pm, q, am, lo, hi)
+        assert int(res.status) == qp.SOLVED
+        np.testing.assert_allclose(np.asarray(res.z, np.float64), ref_z, atol=2e-3)

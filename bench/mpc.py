@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -25,6 +24,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+import _results  # noqa: E402  (bench/ is on sys.path when run as a script)
 from jax4wis import apf, closed_loop, mpc, qp, units
 from jax4wis.params import VehicleParams
 
@@ -132,8 +132,7 @@ def main(argv=None):
     ap.add_argument("--loop-seconds", type=float, default=3.0,
                     help="simulated seconds per closed-loop run (default 3: the approach and "
                     "the avoidance, which starts near X = 30 m)")
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                  "mpc.json"))
+    ap.add_argument("--out", default=os.path.join(_results.RESULTS, "mpc.json"))
     a = ap.parse_args(argv)
     qrows = bench_qp(a.qps, a.repeats)
     print(f"device: {jax.devices()[0].device_kind}, {os.cpu_count()} cpus, jax {jax.__version__}")
@@ -155,10 +154,7 @@ def main(argv=None):
                          "loop_seconds": a.loop_seconds, "loop_weights": "tuned",
                          "loop_controller": "4wisd-dyc, oracle"},
               "qp": qrows, "closed_loop": lrows}
-    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    with open(a.out, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"-> {a.out}")
+    _results.write(result, a.out)
 
 
 if __name__ == "__main__":

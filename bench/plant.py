@@ -13,7 +13,6 @@ best of ``--repeats`` calls after ``block_until_ready``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
@@ -22,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import _results  # noqa: E402  (bench/ is on sys.path when run as a script)
 from jax4wis import rollout, units, vehicle
 from jax4wis.params import PlantConfig, RoadParams, VehicleParams
 from jax4wis.testing import numpy_plant
@@ -88,8 +88,7 @@ def main(argv=None):
     ap.add_argument("--numpy-seconds", type=float, default=0.05,
                     help="simulated seconds for the (slow) NumPy runs (default 0.05)")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
-                                                  "plant.json"))
+    ap.add_argument("--out", default=os.path.join(_results.RESULTS, "plant.json"))
     a = ap.parse_args(argv)
     params = VehicleParams()
     road = RoadParams.patch(0.85, 0.2, 40.0, 120.0)
@@ -126,10 +125,7 @@ def main(argv=None):
                    "batches": a.batches},
         "rows": rows,
     }
-    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    with open(a.out, "w") as f:
-        json.dump(result, f, indent=1)
-    print(f"-> {a.out}")
+    _results.write(result, a.out)
 
 
 if __name__ == "__main__":

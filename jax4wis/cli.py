@@ -97,6 +97,12 @@ def _atomic_dir(out, overwrite):
         os.rename(tmp, out)
 
 
+def _output_args(parser):
+    parser.add_argument("--out", required=True, help="output folder (created; must be empty)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing output folder")
+
+
 def _build_parser():
     p = _Parser(prog="jax4wis", description=(
         "jax4wis: batched, differentiable 4WISD vehicle simulation in JAX. "
@@ -128,8 +134,7 @@ def _build_parser():
     o.add_argument("--torque-amp", type=_finite, default=0.0,
                    help="per-wheel random multisine torque amplitude [N m] (default 0)")
     o.add_argument("--seed", type=int, default=0, help="seed of the random multisines")
-    o.add_argument("--out", required=True, help="output folder (created; must be empty)")
-    o.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    _output_args(o)
 
     g = sub.add_parser("generate", help="generate a batched training data set",
                        description="Run a large batch of varied open-loop rollouts (speeds "
@@ -146,8 +151,7 @@ def _build_parser():
     g.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     g.add_argument("--chunk", type=_count, default=128,
                    help="scenarios per compiled call and per shard (default 128); bounds memory")
-    g.add_argument("--out", required=True, help="output folder (created; must be empty)")
-    g.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    _output_args(g)
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     c = sub.add_parser("simulate", help="closed-loop path tracking (APF + MPC + DYC)",
                        description="Closed-loop obstacle avoidance over a low-friction patch: "
@@ -174,8 +178,7 @@ def _build_parser():
                    help="run N random scenarios instead (mu_low 0.1-0.85, patch start 20-70 m, "
                    "length 20-60 m, speed 60-100 km/h, obstacle 50-80 m)")
     c.add_argument("--seed", type=int, default=0, help="seed of the random scenarios")
-    c.add_argument("--out", required=True, help="output folder (created; must be empty)")
-    c.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    _output_args(c)
     return p
 
 

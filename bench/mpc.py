@@ -70,7 +70,9 @@ def bench_qp(n, repeats):
     pm, q, a, lo, hi, xs = [np.asarray(v, np.float64) for v in qps]
     ref = np.stack([_osqp_solve(pm[i], q[i], a[i], lo[i], hi[i], 1e-10, True).x[:4]
                     for i in range(n)])
-    solve = jax.jit(jax.vmap(lambda *args: qp.solve(*args[:5], x_scale=args[5])))
+    mcfg = mpc.MPCConfig()  # the settings the closed loop solves with
+    solve = jax.jit(jax.vmap(lambda *args: qp.solve(*args[:5], x_scale=args[5], tol=mcfg.qp_tol,
+                                                    maxiter=mcfg.qp_maxiter)))
     t0 = time.perf_counter()
     res = jax.block_until_ready(solve(*qps))
     first = time.perf_counter() - t0

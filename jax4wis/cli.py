@@ -199,6 +199,8 @@ def _cmd_simulate(a):
     cfg = closed_loop.LoopConfig(controller=a.controller, estimator=a.estimator,
                                  dyc=dyc.DYCConfig(mu_mode=a.mu_mode))
     n = int(round(a.seconds / cfg.plant.control_dt))
+    if n < 2:
+        raise UsageError(f"--seconds {a.seconds} is shorter than two control steps")
     f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     if a.scenarios is None:
         specs = [{"mu_low": a.mu_low, "patch_x0_m": a.patch[0], "patch_x1_m": a.patch[1],

@@ -65,9 +65,13 @@ class LoopConfig:
         if abs(self.plant.control_dt - self.mpc.dt) > 1e-12:
             raise ValueError(f"mpc.dt {self.mpc.dt} must equal the control period "
                              f"{self.plant.control_dt}")
-        if self.controller == "fws" and self.mpc.steer_mask != (1.0, 1.0, 0.0, 0.0):
-            object.__setattr__(self, "mpc", dataclasses.replace(
-                self.mpc, steer_mask=(1.0, 1.0, 0.0, 0.0)))
+
+    @property
+    def mpc_config(self) -> mpc.MPCConfig:
+        """The MPC settings this controller runs with (``fws`` steers the front wheels)."""
+        if self.controller == "fws":
+            return dataclasses.replace(self.mpc, steer_mask=(1.0, 1.0, 0.0, 0.0))
+        return self.mpc
 
 
 @struct.dataclass
@@ -123,10 +127,9 @@ def paper_scenario(speed=80.0 / 3.6, mu_low=0.2, patch=(45.0, 85.0), obstacle_x=
 
 def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig) -> Carry:
     s0 = vehicle.initial_state(params, scen.speed)
-    nz = cfg.mpc.n_z
     z = jnp.zeros((), s0.vx.dtype)
-    n_rows = 2 * 4 * cfg.mpc.n_ctrl
-    warm = qp.QPResult(z=jnp.zeros(nz, s0.vx.dtype), dual=jnp.zeros(n_rows, s0.vx.dtype),
+    warm = qp.QPResult(z=jnp.zeros(cfg.mpc.n_z, s0.vx.dtype),
+                       dual=jnp.zeros(cfg.mpc.n_rows, s0.vx.dtype),
                        status=jnp.asarray(qp.SOLVED), iterations=jnp.asarray(0),
                        unconstrained=jnp.asarray(True))
     return Carry(plant=s0, u_prev=jnp.zeros(4, s0.vx.dtype), warm=warm, r_t=z, integ=z,
@@ -159,10 +162,11 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
     out = vehicle.outputs(params, scen.road, s, Command(zero4, zero4))
     fx_hat, fy_hat, beta_hat, vy_hat = _estimate(params, cfg, s, out, c.beta_hat)
 
-    phi_r, y_r, _ = apf.local_path(scen.scene, s.x, s.y, s.vx, cfg.mpc.n_pred, dt)
+    mcfg = cfg.mpc_config
+    phi_r, y_r, _ = apf.local_path(scen.scene, s.x, s.y, s.vx, mcfg.n_pred, dt)
     ref = jnp.stack([phi_r, y_r], axis=1).reshape(-1)
     x0 = jnp.stack([s.vx, vy_hat, s.r, s.psi, s.y])
-    u, res, soft_active = mpc.step(cfg.mpc, weights, params, x0, c.u_prev, fx_hat, ref, c.warm)
+    u, res, soft_active = mpc.step(mcfg, weights, params, x0, c.u_prev, fx_hat, ref, c.warm)
 
     if cfg.controller == "4wisd-dyc":
         mu_true = jnp.mean(out.mu)
@@ -190,7 +194,7 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
               r_des=r_des, mz=mz, y_ref=y_r[0], phi_ref=phi_r[0], qp_status=res.status,
               qp_iterations=res.iterations, soft_active=soft_active, fx=out.fx, fy=out.fy,
               fx_hat=fx_hat, fy_hat=fy_hat, mu=out.mu)
-    carry = Carry(plant=s_next, u_prev=u, warm=mpc.shift(cfg.mpc, res), r_t=r_t, integ=integ,
+    carry = Carry(plant=s_next, u_prev=u, warm=mpc.shift(mcfg, res), r_t=r_t, integ=integ,
                   beta_hat=beta_hat)
     return carry, log
 

@@ -57,7 +57,7 @@ def reference_path(scene: apf.Scene, speed, seconds, dt=0.01):
 def compute(log, scene: apf.Scene, speed, params, dt, seconds):
     """Metrics of one closed-loop run (``log`` fields as NumPy arrays, time first)."""
     g = {k: np.asarray(v, np.float64) for k, v in log._asdict().items()}
-    x_ref, y_ref = reference_path(scene, speed, seconds)
+    x_ref, y_ref = reference_path(scene, speed, seconds, dt)
     dev = g["y"] - np.interp(g["x"], x_ref, y_ref)
     peak = float(np.max(np.abs(y_ref)))
     clear = box_clearance(g["x"], g["y"], float(scene.obstacle_x), float(scene.obstacle_y),

@@ -79,6 +79,11 @@ class MPCConfig:
     def n_z(self):
         return NU * self.n_ctrl
 
+    @property
+    def n_rows(self):
+        """Rows of the QP of ``build_qp``: input magnitudes and increments."""
+        return 2 * NU * self.n_ctrl
+
 
 @struct.dataclass
 class MPCWeights:
@@ -206,14 +211,17 @@ def solve_soft(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
     that violates its bound (or did before) gets the penalty w_s (y_j - b_j)^2, b_j the
     bound it crosses, w_s = ``slack_weight`` x mean diag(P), and the QP is solved again.
     So a QP is never infeasible, and an output bound is kept to within about 1/w_s of
-    the violation the moves cannot avoid.
-    Returns (QPResult, soft_active: bool, any output row penalised).
+    the violation the moves cannot avoid. Rows stay penalised once marked (no cycling
+    between passes), which pulls such an output to its bound, not just inside it.
+    Returns (QPResult of the last pass that converged, else of the last pass, with
+    ``iterations`` summed over all passes; soft_active: any output row penalised).
     """
     h_out, free, y_max = soft
     ws = cfg.slack_weight * jnp.mean(jnp.diag(p))
     solve = lambda pp, qq, wm: qp.solve(pp, qq, a, lo, hi, x_scale=x_scale, warm=wm,  # noqa
                                         tol=cfg.qp_tol, maxiter=cfg.qp_maxiter)
     res = solve(p, q, warm)
+    best, iters = res, res.iterations
     active = jnp.zeros_like(free, dtype=bool)
     for _ in range(cfg.soft_iters):
         y = free + h_out @ res.z
@@ -223,6 +231,10 @@ def solve_soft(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
         p2 = p + 2.0 * ws * h_out.T @ (m[:, None] * h_out)
         q2 = q + 2.0 * ws * h_out.T @ (m * (free - b))
         res = solve(p2, q2, res)
+        iters = iters + res.iterations
+        # keep the last pass that converged: a failed re-solve must not discard it
+        best = jax.tree.map(lambda a, b_: jnp.where(res.status == qp.SOLVED, a, b_), res, best)
+    res = best._replace(iterations=iters)
     return res, jnp.any(active)
 
 

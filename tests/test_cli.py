@@ -29,6 +29,7 @@ def _run(capsys, *argv):
     (["generate", "--scenarios", "0", "--seconds", "1"], "must be >= 1"),
     (["generate", "--scenarios", "2", "--seconds", "-1"], "duration must be > 0"),
     (["generate", "--scenarios", "2", "--seconds", "1", "--rate-hz", "300"], "divide"),
+    (["simulate", "--seconds", "0.004"], "shorter than two control steps"),
 ])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(capsys, tmp_path, argv, needle):
     out = tmp_path / "out"

@@ -75,4 +75,5 @@ def test_bad_loop_config():
         closed_loop.LoopConfig(controller="rws")
     with pytest.raises(ValueError, match="estimator"):
         closed_loop.LoopConfig(estimator="kalman")
-    assert closed_loop.LoopConfig(controller="fws").mpc.steer_mask == (1.0, 1.0, 0.0, 0.0)
+    assert closed_loop.LoopConfig(controller="fws").mpc_config.steer_mask == (1.0, 1.0, 0.0, 0.0)
+    assert closed_loop.LoopConfig(controller="4wis").mpc_config.steer_mask == (1.0,) * 4

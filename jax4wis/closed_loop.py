@@ -175,7 +175,7 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
         mu = dyc.friction_for_bound(cfg.dyc, mu_true, jnp.clip(util, 0.1, 1.2))
         r_t, r_des = dyc.desired_yaw_rate(cfg.dyc, params, c.r_t, s.vx, u, mu, dt)
         mz, _ = dyc.yaw_moment(cfg.dyc, params, s.r, r_des, beta_hat, fy_hat, s.delta)
-        t_dyc = dyc.torque_split(cfg.dyc, params, mz, s.delta, fz_qs)
+        t_dyc = dyc.torque_split(params, mz, s.delta, fz_qs)
     else:
         r_t, r_des, mz, t_dyc = c.r_t, jnp.zeros_like(s.r), jnp.zeros_like(s.r), zero4
 

@@ -52,10 +52,7 @@ class Scenario(NamedTuple):
 
 def linear_steer_for(params: VehicleParams, speed, ay):
     """[rad] front steer giving lateral acceleration ``ay`` on the linear bicycle model."""
-    wb = params.wheelbase
-    k_us = params.mass * (params.lr * params.cr - params.lf * params.cf) / (
-        2.0 * params.cf * params.cr * wb)
-    return ay * (wb + k_us * speed**2) / speed**2
+    return ay * (params.wheelbase + params.understeer_gradient * speed**2) / speed**2
 
 
 def sample_scenario(params: VehicleParams, key, seconds) -> Scenario:

@@ -64,10 +64,7 @@ class DYCConfig:
 
 def bicycle_yaw_rate(params: VehicleParams, vx, delta_f):
     """[rad/s] steady-state yaw rate of the linear bicycle model (eq. 42)."""
-    wb = params.lf + params.lr
-    k = params.mass * (params.lr * params.cr - params.lf * params.cf) / (
-        2.0 * params.cf * params.cr * wb)
-    return vx / (wb + k * vx * vx) * delta_f
+    return vx / (params.wheelbase + params.understeer_gradient * vx * vx) * delta_f
 
 
 def desired_yaw_rate(cfg: DYCConfig, params, r_t, vx, delta, mu, dt):
@@ -103,17 +100,22 @@ def quasi_static_loads(params: VehicleParams, ax, ay):
                       rear - lat * r_share, rear + lat * r_share])
 
 
-def torque_split(cfg: DYCConfig, params: VehicleParams, mz, delta, fz):
+def _fx_arm(params: VehicleParams, delta):
+    """(4,) [m] yaw-moment arm of a longitudinal wheel force at steer ``delta``."""
+    return params.wheel_x * jnp.sin(delta) - params.wheel_y * jnp.cos(delta)
+
+
+def torque_split(params: VehicleParams, mz, delta, fz):
     """(4,) [N m] wheel torques whose longitudinal forces make yaw moment ``mz`` (eq. 49,
     as the load-weighted least-norm split of the module docstring)."""
-    arm = params.wheel_x * jnp.sin(delta) - params.wheel_y * jnp.cos(delta)
+    arm = _fx_arm(params, delta)
     w = jnp.maximum(fz, 0.0) / jnp.maximum(jnp.sum(jnp.maximum(fz, 0.0)), 1.0)
     return params.r_eff * w * arm * mz / jnp.sum(w * arm * arm)
 
 
 def yaw_moment_of_forces(params: VehicleParams, fx, delta):
     """[N m] yaw moment of longitudinal wheel forces fx (4,) at steer delta (4,)."""
-    return jnp.sum(fx * (params.wheel_x * jnp.sin(delta) - params.wheel_y * jnp.cos(delta)))
+    return jnp.sum(fx * _fx_arm(params, delta))
 
 
 def friction_for_bound(cfg: DYCConfig, mu_true, mu_est):

@@ -211,6 +211,13 @@ class VehicleParams:
         return self.lf + self.lr
 
     @property
+    def understeer_gradient(self):
+        """[s^2/m] K of the linear bicycle model, r / delta = vx / (L + K vx^2) (paper eq. 42,
+        per-tire Table I stiffness)."""
+        return self.mass * (self.lr * self.cr - self.lf * self.cf) / (
+            2.0 * self.cf * self.cr * self.wheelbase)
+
+    @property
     def m_sprung(self):
         return self.mass - 4.0 * self.m_unsprung
 

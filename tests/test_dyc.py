@@ -20,7 +20,7 @@ def test_torque_split_reproduces_the_requested_yaw_moment_at_any_steer():
     for delta in deltas:
         fz = jnp.asarray(rng.uniform(2000, 6000, 4))
         mz = float(rng.uniform(-3000, 3000))
-        t = dyc.torque_split(CFG, P, mz, delta, fz)
+        t = dyc.torque_split(P, mz, delta, fz)
         assert np.all(np.isfinite(np.asarray(t)))
         got = float(dyc.yaw_moment_of_forces(P, t / P.r_eff, delta))
         np.testing.assert_allclose(got, mz, rtol=1e-5, atol=1e-3)
@@ -30,14 +30,14 @@ def test_torque_split_is_eq_49_when_the_arms_are_equal():
     fz = jnp.asarray([5200.0, 4900.0, 3300.0, 3100.0])
     w = fz / fz.sum()
     arm = -P.wheel_y  # straight wheels
-    t = dyc.torque_split(CFG, P, 1200.0, jnp.zeros(4), fz)
+    t = dyc.torque_split(P, 1200.0, jnp.zeros(4), fz)
     np.testing.assert_allclose(np.asarray(t), np.asarray(w * 1200.0 / arm * P.r_eff), rtol=1e-5)
 
 
 def test_positive_yaw_moment_request_turns_the_car_left():
     v = units.kmh(80.0)
     ff = float(P.f_rr * P.mass * P.g * P.r_eff / 4)
-    split = dyc.torque_split(CFG, P, 1500.0, jnp.zeros(4), P.fz_static)
+    split = dyc.torque_split(P, 1500.0, jnp.zeros(4), P.fz_static)
     cmds = vehicle.Command(jnp.zeros((N_STEPS, 4)), jnp.broadcast_to(split + ff, (N_STEPS, 4)))
     _, (st, _) = simulate(P, RoadParams.uniform(0.85), vehicle.initial_state(P, v), cmds)
     assert float(st.r[-1]) > 0.01 and float(st.y[-1]) > 0.5 and float(st.psi[-1]) > 0.0

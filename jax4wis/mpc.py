@@ -19,9 +19,9 @@ vx drifts by the whole longitudinal acceleration).
 Linearised with ``jax.jacfwd`` at the current state and previous input (eq. 27),
 Euler-discretised (eq. 28), augmented with the previous input (eq. 29-30) and condensed
 over the horizon (eq. 33): Y_p = F x~ + H dU + E. The QP (eq. 34-38) over z = dU has
-hard bounds on u and du; the output bounds |phi_k| <= phi_max, |Y_k| <= y_max are soft,
-as quadratic penalties on the rows that would violate them (``solve_soft``), so the QP
-is never infeasible.
+hard bounds on u and du; the output bounds |phi_k| <= phi_max, |Y_k| <= y_max are soft
+(a slack with a quadratic penalty, eliminated in closed form inside the ADMM solver,
+``qp.Soft``), so the QP is never infeasible.
 """
 
 from __future__ import annotations
@@ -47,10 +47,11 @@ class MPCConfig:
       n_pred, n_ctrl: prediction horizon Np and control horizon Nu.
       u_max: [rad] |delta_i|; du_max: [rad/s] steer-rate bound (times dt per step).
       phi_max: [rad] |phi| over the horizon (soft); y_max: [m] |Y| (soft).
-      slack_weight: soft-output penalty relative to P's mean diagonal.
-      soft_iters: penalty active-set passes for the soft output bounds.
+      slack_weight: soft-output penalty w_s d^2 on a violation d, w_s = slack_weight x
+        P's mean diagonal.
       steer_mask: which wheels the MPC steers (FWS: (1, 1, 0, 0)).
-      qp_tol, qp_maxiter: BoxOSQP settings on the equilibrated QP.
+      qp_tol, qp_maxiter: ADMM tolerance and iteration cap on the equilibrated QP
+        (``qp.solve``).
     """
 
     dt: float = 0.01
@@ -61,10 +62,10 @@ class MPCConfig:
     phi_max: float = units.deg(21.0)
     y_max: float = 5.0
     slack_weight: float = 100.0
-    soft_iters: int = 2
     steer_mask: tuple = (1.0, 1.0, 1.0, 1.0)
-    qp_tol: float = 1e-5
-    qp_maxiter: int = 500  # converging MPC QPs took <= 301 iterations (1024 sampled, tol 1e-5)
+    qp_tol: float = 1e-3   # with polishing: first move within 1e-3 deg of OSQP (bench/mpc.py)
+    qp_maxiter: int = 1000
+    qp_phases: tuple = ()
 
     def __post_init__(self):
         if not 0 < self.n_ctrl <= self.n_pred:
@@ -81,8 +82,9 @@ class MPCConfig:
 
     @property
     def n_rows(self):
-        """Rows of the QP of ``build_qp``: input magnitudes and increments."""
-        return 2 * NU * self.n_ctrl
+        """Rows of the QP of ``build_qp``: input magnitudes and increments (hard), then
+        phi and Y over steps 2..Np (soft)."""
+        return 2 * NU * self.n_ctrl + NY * (self.n_pred - 1)
 
 
 @struct.dataclass
@@ -94,9 +96,8 @@ class MPCWeights:
     r: jax.Array = struct.field(default=1000.0)    # [1/rad^2] steer increment (paper R = 1000)
 
 
-#: candidate SI-unit weights to compare with the paper's (whose Q = 1, R = 1000 give a
-#: condensed Hessian of almost exactly 2000 I and tiny moves). Not yet checked in closed
-#: loop; with them the steer-rate bound binds and BoxOSQP does not converge (qp.py).
+#: SI-unit weights to compare with the paper's (whose Q = 1, R = 1000 give a condensed
+#: Hessian of almost exactly 2000 I and tiny moves); with them the steer-rate bound binds.
 TUNED = MPCWeights(q_phi=50.0, q_y=50.0, r=1.0)
 
 
@@ -177,9 +178,10 @@ def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_pre
       u_prev: (4,) [rad] previous steer.
     Returns:
       P (nz, nz), q (nz,), A (m, nz), l (m,), u (m,), x_scale (nz,), and the soft output
-      bounds (H_out (k, nz), free_out (k,), y_max_out (k,)): |free_out + H_out z| <= y_max_out
-      for the outputs of steps 2..Np (with Euler discretisation phi_1 and Y_1 do not
-      depend on the moves).
+      rows ``qp.Soft``: |free + H_out z| <= y_max for the outputs of steps 2..Np (with
+      Euler discretisation phi_1 and Y_1 do not depend on the moves), penalised by
+      w_s d^2 on a violation d, w_s = ``slack_weight`` x mean diag(P). The hard-row
+      matrix A depends only on the configuration, so a batch shares it.
     """
     nu, npred = NU * cfg.n_ctrl, cfg.n_pred
     free = f_mat @ xa0 + e_vec   # outputs with no moves
@@ -199,43 +201,21 @@ def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_pre
     hi = jnp.concatenate([lim - up, dmax])
     x_scale = jnp.full((nu,), cfg.du_max * cfg.dt, h_mat.dtype)
     y_max = jnp.tile(jnp.asarray([cfg.phi_max, cfg.y_max], h_mat.dtype), npred - 1)
-    return p, q, a, lo, hi, x_scale, (hm[2:], free[2:], y_max)
-
-
-def solve_soft(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
-    """Solve the QP with the soft output bounds as exact-at-the-limit quadratic penalties.
-
-    The output bounds are handled by a small active-set loop on penalties rather than by
-    slack rows: BoxOSQP does not converge on the slack formulation (documented in
-    qp.py). First the QP without them; then, ``cfg.soft_iters`` times, every output row
-    that violates its bound (or did before) gets the penalty w_s (y_j - b_j)^2, b_j the
-    bound it crosses, w_s = ``slack_weight`` x mean diag(P), and the QP is solved again.
-    So a QP is never infeasible, and an output bound is kept to within about 1/w_s of
-    the violation the moves cannot avoid. Rows stay penalised once marked (no cycling
-    between passes), which pulls such an output to its bound, not just inside it.
-    Returns (QPResult of the last pass that converged, else of the last pass, with
-    ``iterations`` summed over all passes; soft_active: any output row penalised).
-    """
-    h_out, free, y_max = soft
     ws = cfg.slack_weight * jnp.mean(jnp.diag(p))
-    solve = lambda pp, qq, wm: qp.solve(pp, qq, a, lo, hi, x_scale=x_scale, warm=wm,  # noqa
-                                        tol=cfg.qp_tol, maxiter=cfg.qp_maxiter)
-    res = solve(p, q, warm)
-    best, iters = res, res.iterations
-    active = jnp.zeros_like(free, dtype=bool)
-    for _ in range(cfg.soft_iters):
-        y = free + h_out @ res.z
-        active = active | (jnp.abs(y) > y_max)
-        b = jnp.sign(y) * y_max
-        m = active.astype(p.dtype)
-        p2 = p + 2.0 * ws * h_out.T @ (m[:, None] * h_out)
-        q2 = q + 2.0 * ws * h_out.T @ (m * (free - b))
-        res = solve(p2, q2, res)
-        iters = iters + res.iterations
-        # keep the last pass that converged: a failed re-solve must not discard it
-        best = jax.tree.map(lambda a, b_: jnp.where(res.status == qp.SOLVED, a, b_), res, best)
-    res = best._replace(iterations=iters)
-    return res, jnp.any(active)
+    soft = qp.Soft(S=hm[2:], ls=-y_max - free[2:], us=y_max - free[2:],
+                   w1=jnp.zeros_like(y_max), w2=jnp.full_like(y_max, 2.0) * ws)
+    return p, q, a, lo, hi, x_scale, soft
+
+
+def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
+    """One QP solve with the soft output rows. Returns (QPResult, soft_active: an
+    output row lies outside its bound at the solution, i.e. the slack was used)."""
+    res = qp.solve(p, q, a, lo, hi, x_scale=x_scale, warm=warm, soft=soft, tol=cfg.qp_tol,
+                   maxiter=cfg.qp_maxiter, phases=cfg.qp_phases)
+    y = soft.S @ res.z
+    scale = jnp.maximum(jnp.abs(soft.us - soft.ls), 1.0)
+    active = jnp.any((y < soft.ls - 1e-6 * scale) | (y > soft.us + 1e-6 * scale))
+    return res, active
 
 
 def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_hat, ref,
@@ -258,7 +238,7 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
     f_mat, h_mat, e_vec = condense(*augment(ad, bd, d), cfg.n_pred, cfg.n_ctrl)
     xa0 = jnp.concatenate([x0, u_prev])
     p, q, am, lo, hi, xs, soft = build_qp(cfg, w, f_mat, h_mat, e_vec, xa0, ref, u_prev)
-    res, soft_active = solve_soft(cfg, p, q, am, lo, hi, xs, soft, warm)
+    res, soft_active = solve(cfg, p, q, am, lo, hi, xs, soft, warm)
     u = jnp.where(res.status == qp.SOLVED, u_prev + res.z[:NU], u_prev)
     return u, res, soft_active
 

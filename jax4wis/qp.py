@@ -1,31 +1,32 @@
-"""The QP seam: dense box-constrained QPs solved with jaxopt's BoxOSQP.
+"""The QP seam: small dense QPs with hard and soft row bounds, batched with ``jax.vmap``.
 
-    minimise 1/2 z' P z + q' z   subject to   l <= A z <= u
+    minimise 1/2 z' P z + q' z + sum_soft [w1 d_i + w2/2 d_i^2]
+    subject to l_i <= (A z)_i <= u_i for the hard rows,
 
-jaxopt is no longer maintained; everything that touches it is in this module, so a
-swap of solver touches only this file. Measured pitfalls (DESIGN.md section 8) and
-what is done about them:
+where d_i is how far a soft row's (A z)_i lies outside [l_i, u_i] (a slack with linear
+and quadratic penalty, eliminated in closed form). Everything that touches a QP solver is
+in this module. Two methods:
 
-* BoxOSQP's stopping rule is absolute and it does no internal scaling, so the
-  problem is equilibrated first: variables scaled by ``x_scale`` (for the MPC, the
-  steer-rate limit), the cost by its mean diagonal, every constraint row to unit norm.
-* ``implicit_diff=False`` with ``unroll="auto"`` runs all ``maxiter`` iterations; we
-  keep implicit differentiation (needed for gradients through the MPC anyway).
-* Most MPC QPs have no active constraint. The unconstrained minimiser (one Cholesky
-  solve) is computed first; if it satisfies every constraint it is the exact
-  solution and is returned as SOLVED with zero iterations. Otherwise BoxOSQP runs,
-  warm-started from the previous solution when one is given.
+* ``"admm"`` (default): OSQP's ADMM algorithm (Stellato et al. 2020, Alg. 1) written for
+  this problem size. The KKT matrix P + sigma I + A' diag(rho) A (n x n, n = 16 for the
+  MPC) is inverted once per rho and reused by every iteration, so an iteration is two
+  small mat-vecs; rho adapts as in OSQP (checked every ``check_every`` iterations). A soft
+  row's z-update is the proximal map of its penalty, so soft output bounds need no slack
+  variables and one solve (the slack form stalled BoxOSQP, below).
+* ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. Measured
+  here (bench/mpc.py): its inner CG solve per iteration and an internal LU under vmap make
+  it about 20x slower per QP than "admm" at equal accuracy, and with the cost and rows
+  equilibrated its absolute stopping rule still failed on a quarter of the constrained
+  MPC QPs within 4000 iterations. jaxopt is unmaintained; the design card's "solved with
+  jaxopt" is kept as this option, not as the default (see bench/README.md).
 
-* The cost is scaled by the larger of P's mean diagonal and |q|_inf (as OSQP does):
-  with P's diagonal alone, a large q left the absolute dual residual at float32
-  rounding level and half of the constrained MPC QPs never reported SOLVED although
-  their iterate was within 1e-6 deg of OSQP's.
-* tol 1e-5 on the equilibrated problem keeps the first move within 6e-4 deg of OSQP's
-  on 1024 sampled MPC QPs (1e-4 left up to 8e-3 deg).
-* Measured: slack rows for soft output bounds (one slack shared by 30 rows) stall
-  BoxOSQP (no convergence in 4000 iterations, float32 or float64), so the MPC keeps
-  only the u and du rows here and handles soft outputs by penalties (``mpc.solve_soft``).
-Callers must check ``status``.
+Both work on an equilibrated problem: variables scaled by ``x_scale`` (for the MPC, the
+steer-rate limit), the cost by the larger of P's mean diagonal and |q|_inf (as OSQP
+does), every row to unit norm. Both first try the unconstrained minimiser (one Cholesky
+solve): if it satisfies every row, it is the exact solution (about 80 % of MPC QPs) and
+is returned as SOLVED with zero iterations. Under vmap the iterations run until the
+slowest problem of the batch has converged (or ``maxiter``); converged problems are
+frozen. Callers must check ``status``.
 """
 
 from __future__ import annotations
@@ -34,76 +35,299 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxopt import BoxOSQP
 
-SOLVED = 1  # == BoxOSQP.SOLVED
-_FAR = 1e3  # bound standing in for +-inf in the equilibrated problem
+SOLVED = 1     # == BoxOSQP.SOLVED
+MAX_ITER = 2   # did not converge within maxiter
+METHODS = ("admm", "boxosqp")
+_FAR = 1e3     # bound standing in for +-inf in BoxOSQP's equilibrated problem
+_POLISH_TOL = 1e-5  # primal and dual consistency of a polished point (equilibrated units)
 
 
 class QPResult(NamedTuple):
     z: jax.Array          # (n,) primal solution, original scaling
-    dual: jax.Array       # (m,) dual of the row constraints (equilibrated scaling)
+    dual: jax.Array       # (m,) row multipliers (equilibrated scaling)
     status: jax.Array     # int, SOLVED (1) or not
-    iterations: jax.Array  # int, ADMM iterations (0: unconstrained solution was feasible)
+    iterations: jax.Array  # int, ADMM iterations (0: unconstrained solution was exact)
     unconstrained: jax.Array  # bool, the unconstrained minimiser was feasible
 
 
-def _feasible(A, l, u, z, tol):
-    az = A @ z
-    return jnp.all((az >= l - tol) & (az <= u + tol))
+class Soft(NamedTuple):
+    """Soft rows: ls <= S z <= us penalised by w1 d + w2/2 d^2, d the violation.
+
+    Kept apart from the hard rows so that a hard-row matrix shared by a batch stays
+    unbatched under vmap (a mat-mat product instead of one mat-vec per problem).
+    """
+
+    S: jax.Array      # (k, n)
+    ls: jax.Array     # (k,)
+    us: jax.Array     # (k,)
+    w1: jax.Array     # (k,) linear penalty per unit of violation
+    w2: jax.Array     # (k,) quadratic penalty per unit of violation squared
 
 
-def solve(P, q, A, l, u, x_scale=None, warm=None, tol=1e-5, maxiter=4000, feas_tol=1e-6):
+def spd_inverse(a):
+    """Inverse of a small symmetric positive definite matrix by unrolled Gauss-Jordan.
+
+    No pivoting is needed for SPD matrices. Pure element-wise ops: measured faster under
+    vmap than LAPACK's batched calls for 16 x 16 on this CPU, and batched LAPACK calls
+    inside a vmapped while loop hung XLA:CPU at batch 256-1024 (jax 0.10.2; all worker
+    threads idle, main thread waiting).
+    """
+    n = a.shape[-1]
+    m = jnp.concatenate([a, jnp.eye(n, dtype=a.dtype)], axis=-1)
+    for k in range(n):
+        piv = m[k] / m[k, k]
+        m = (m - jnp.outer(m[:, k], piv)).at[k].set(piv)
+    return m[:, n:]
+
+
+def _unit_rows(A, d):
+    Aw = A * d[None, :]
+    rn = jnp.maximum(jnp.linalg.norm(Aw, axis=1), 1e-12)
+    return Aw / rn[:, None], rn
+
+
+def _equilibrate(P, q, A, l, u, x_scale, soft):
+    n = q.shape[-1]
+    d = jnp.ones(n, q.dtype) if x_scale is None else x_scale
+    Pw = P * d[:, None] * d[None, :]
+    qw = q * d
+    c = jnp.maximum(jnp.mean(jnp.diag(Pw)), jnp.max(jnp.abs(qw)))
+    Aw, rn = _unit_rows(A, d)
+    eq = (Pw / c, qw / c, Aw, l / rn, u / rn)
+    if soft is None:
+        return d, eq, None
+    Sw, rs = _unit_rows(soft.S, d)
+    # a row scaled by 1/rs has its violation scaled by 1/rs; the cost is scaled by 1/c
+    return d, eq, Soft(Sw, soft.ls / rs, soft.us / rs, soft.w1 * rs / c, soft.w2 * rs**2 / c)
+
+
+def _soft_prox(v, sw, rho):
+    """Proximal map of the soft-row penalty with step 1/rho."""
+    p = jnp.clip(v, sw.ls, sw.us)
+    dist = jnp.abs(v - p)
+    return p + jnp.sign(v - p) * jnp.maximum(0.0, (rho * dist - sw.w1) / (rho + sw.w2))
+
+
+class _Rows(NamedTuple):
+    """The row operator [A; S] and its z-update, hard block first."""
+
+    A: jax.Array
+    l: jax.Array
+    u: jax.Array
+    soft: Soft | None
+
+    def dot(self, x):
+        ax = self.A @ x
+        return ax if self.soft is None else jnp.concatenate([ax, self.soft.S @ x])
+
+    def tdot(self, y):
+        m = self.l.shape[0]
+        out = self.A.T @ y[:m]
+        return out if self.soft is None else out + self.soft.S.T @ y[m:]
+
+    def gram(self, rho):
+        m = self.l.shape[0]
+        g = self.A.T @ (rho[:m, None] * self.A)
+        return g if self.soft is None else g + self.soft.S.T @ (rho[m:, None] * self.soft.S)
+
+    def prox(self, v, rho):
+        m = self.l.shape[0]
+        p = jnp.clip(v[:m], self.l, self.u)
+        if self.soft is None:
+            return p
+        return jnp.concatenate([p, _soft_prox(v[m:], self.soft, rho[m:])])
+
+    @property
+    def size(self):
+        return self.l.shape[0] + (0 if self.soft is None else self.soft.ls.shape[0])
+
+
+def _admm(Pw, qw, rows, x0, y0, tol, maxiter, check_every, rho0, phases, sigma=1e-6,
+          alpha=1.6):
+    n, m = qw.shape[0], rows.size
+    eye = jnp.eye(n, dtype=qw.dtype)
+    inf = lambda v: jnp.max(jnp.abs(v))  # noqa: E731
+
+    def factor(rho):
+        return spd_inverse(Pw + sigma * eye + rows.gram(rho))
+
+    def residuals(x, z, y):
+        ax, px, aty = rows.dot(x), Pw @ x, rows.tdot(y)
+        rp, rd = inf(ax - z), inf(px + qw + aty)
+        sp_ = jnp.maximum(inf(ax), inf(z))
+        sd = jnp.maximum(jnp.maximum(inf(px), inf(aty)), inf(qw))
+        done = (rp <= tol + tol * sp_) & (rd <= tol + tol * sd)
+        # OSQP's rho update: balance the normalised residuals
+        ratio = jnp.sqrt((rp / (sp_ + 1e-10)) / (rd / (sd + 1e-10) + 1e-10))
+        return done, ratio
+
+    def iterate(_, s):
+        x, z, y, rho, kinv = s
+        xt = kinv @ (sigma * x - qw + rows.tdot(rho * z - y))
+        zt = rows.dot(xt)
+        x = alpha * xt + (1.0 - alpha) * x
+        zr = alpha * zt + (1.0 - alpha) * z
+        zn = rows.prox(zr + y / rho, rho)
+        y = y + rho * (zr - zn)
+        return x, zn, y, rho, kinv
+
+    rho = jnp.full(m, rho0, qw.dtype)
+    s = (x0, rows.prox(rows.dot(x0), rho), y0, rho, factor(rho))
+    done = residuals(*s[:3])[0]
+    it = jnp.asarray(0)
+    # rho adapts after fixed iteration counts only: under vmap, a data-dependent
+    # refactorisation would be computed for every problem at every check
+    for k in phases:
+        s1 = jax.lax.fori_loop(0, k, iterate, s)
+        done1, ratio = residuals(*s1[:3])
+        rho1 = jnp.clip(s1[3] * ratio, 1e-6, 1e6)
+        s1 = s1[:3] + (rho1, factor(rho1))
+        s = jax.tree.map(lambda a, b: jnp.where(done, a, b), s, s1)  # done ones stay
+        done, it = done | done1, it + k
+
+    def cond(c):
+        return ~c[0] & (c[1] < maxiter)
+
+    def body(c):
+        _, i, s = c
+        s = jax.lax.fori_loop(0, check_every, iterate, s)
+        return residuals(*s[:3])[0], i + check_every, s
+
+    done, it, (x, z, y, _, _) = jax.lax.while_loop(cond, body, (done, it, s))
+    return x, z, y, done, it
+
+
+def _polish(Pw, qw, rows, x, z, y, tol, rounds=3, rho_p=1e4, delta=1e-7, n_refine=4):
+    """Active-set refinement of a converged ADMM iterate (OSQP's polishing, repeated as
+    a primal-dual active-set method). Each round guesses the active set from (x, y) (a
+    hard row is active where y + (A x - b) points outside, a soft row is penalised
+    where its value lies outside), solves that equality-constrained problem by a few
+    augmented-Lagrangian steps, and takes the result as the next guess. The final point
+    is accepted only if it is primal and dual consistent. Returns (x, y, accepted)."""
+    m = rows.l.shape[0]
+    n = qw.shape[0]
+    eye = jnp.eye(n, dtype=qw.dtype)
+    A, sw = rows.A, rows.soft
+    lo_f = jnp.where(jnp.isfinite(rows.l), rows.l, -1e30)
+    hi_f = jnp.where(jnp.isfinite(rows.u), rows.u, 1e30)
+    yh = y[:m]
+    xp = x
+    ax = z[:m]
+    sx = None if sw is None else z[m:]
+    acc, x_acc, y_acc = jnp.asarray(False), x, y
+    for _ in range(rounds):
+        upper = yh + (ax - hi_f) > 0
+        lower = (yh + (ax - lo_f) < 0) & ~upper
+        act = (lower | upper).astype(qw.dtype)
+        b = jnp.where(lower, lo_f, jnp.where(upper, hi_f, 0.0))
+        p2, q2 = Pw, qw
+        if sw is not None:
+            out_lo, out_hi = sx < sw.ls, sx > sw.us
+            o = (out_lo | out_hi).astype(qw.dtype)
+            bo = jnp.where(out_lo, sw.ls, jnp.where(out_hi, sw.us, 0.0))
+            sg = jnp.where(out_lo, -1.0, 1.0)
+            p2 = Pw + sw.S.T @ ((o * sw.w2)[:, None] * sw.S)
+            q2 = qw + sw.S.T @ (o * (sg * sw.w1 - sw.w2 * bo))
+        kinv = spd_inverse(p2 + delta * eye + rho_p * A.T @ (act[:, None] * A))
+        yh = yh * act
+        for _ in range(n_refine):
+            xp = kinv @ (delta * xp - q2 - A.T @ yh + rho_p * A.T @ (act * b))
+            yh = yh + rho_p * act * (A @ xp - b)
+        ax = A @ xp
+        ok = jnp.all(act * jnp.abs(ax - b) <= tol)
+        ok &= jnp.all((ax >= rows.l - tol) & (ax <= rows.u + tol))
+        ok &= jnp.all(jnp.where(lower, yh <= tol, True) & jnp.where(upper, yh >= -tol, True))
+        y_new = yh
+        if sw is not None:
+            sx = sw.S @ xp
+            inside = (sx >= sw.ls - tol) & (sx <= sw.us + tol)
+            ok &= jnp.all(jnp.where(o > 0, sg * (sx - bo) >= -tol, inside))
+            y_new = jnp.concatenate([yh, o * (sg * sw.w1 + sw.w2 * (sx - bo))])
+        # the first consistent round is kept (a later one may cycle away from it)
+        x_acc = jnp.where(acc, x_acc, xp)
+        y_acc = jnp.where(acc, y_acc, y_new)
+        acc = acc | ok
+    return x_acc, y_acc, acc
+
+
+def _boxosqp(Pw, qw, Aw, lw, uw, w0, y0, tol, maxiter):
+    from jaxopt import BoxOSQP
+
+    # "cg" measured 3.3x faster than "lu" under vmap for these 16-variable QPs
+    solver = BoxOSQP(tol=tol, maxiter=maxiter, eq_qp_solve="cg",
+                     check_primal_dual_infeasability=False, jit=True)
+    lw, uw = jnp.maximum(lw, -_FAR), jnp.minimum(uw, _FAR)  # its residuals misbehave with inf
+    init = solver.init_params(w0, (Pw, qw), Aw, (lw, uw))
+    init = init._replace(primal=(w0, jnp.clip(Aw @ w0, lw, uw)), dual_eq=y0)
+    sol, state = solver.run(init, params_obj=(Pw, qw), params_eq=Aw, params_ineq=(lw, uw))
+    return sol.primal[0], sol.dual_eq, state.status, state.iter_num
+
+
+def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1000,
+          feas_tol=1e-6, method="admm", check_every=10, rho=0.1, phases=(), polish=True):
     """Solve one dense QP (vmap for a batch).
 
     Args:
       P: (n, n) symmetric positive definite cost Hessian.
       q: (n,) linear cost.
-      A: (m, n) constraint matrix; l, u: (m,) bounds (+-inf allowed).
+      A: (m, n) hard rows; l, u: (m,) bounds (+-inf allowed). An A shared by a batch
+        (unbatched under vmap) is cheaper.
       x_scale: (n,) typical magnitude of each variable (equilibration); default 1.
       warm: optional QPResult of a neighbouring problem (its z and dual are reused).
-      tol: BoxOSQP absolute tolerance on the equilibrated problem.
+      soft: optional ``Soft`` rows ("admm" only).
+      tol: absolute and relative tolerance on the equilibrated residuals.
       maxiter: iteration cap.
-      feas_tol: constraint tolerance (equilibrated rows have unit norm) for accepting
-        the unconstrained minimiser.
+      feas_tol: row tolerance (equilibrated rows have unit norm) for accepting the
+        unconstrained minimiser.
+      method: "admm" or "boxosqp" (module docstring).
+      check_every, rho, phases: ADMM residual-check period, initial step size, and the
+        iteration counts after which rho adapts (OSQP's rule).
+      polish: refine a converged ADMM solution on its active set (OSQP's polishing).
     Returns:
       QPResult.
     """
-    n = q.shape[-1]
-    d = jnp.ones(n, q.dtype) if x_scale is None else x_scale
-    # z = d * w: cost in w, then scale the cost and the rows
-    Pw = P * d[:, None] * d[None, :]
-    qw = q * d
-    # cost scaling as OSQP's: by the larger of the curvature and the linear term, so the
-    # absolute dual residual is not dominated by float32 rounding of a large q
-    c = jnp.maximum(jnp.mean(jnp.diag(Pw)), jnp.max(jnp.abs(qw)))
-    Pw, qw = Pw / c, qw / c
-    Aw = A * d[None, :]
-    rn = jnp.maximum(jnp.linalg.norm(Aw, axis=1), 1e-12)
-    # one-sided rows: a finite far bound (BoxOSQP's residuals misbehave with inf)
-    Aw, lw, uw = Aw / rn[:, None], jnp.maximum(l / rn, -_FAR), jnp.minimum(u / rn, _FAR)
+    if method not in METHODS:
+        raise ValueError(f"method: one of {METHODS}, got {method!r}")
+    if soft is not None and method != "admm":
+        raise ValueError("soft rows need method='admm'")
+    d, (Pw, qw, Aw, lw, uw), sw = _equilibrate(P, q, A, l, u, x_scale, soft)
+    rows = _Rows(Aw, lw, uw, sw)
+    m = rows.size
+    w_unc = spd_inverse(Pw) @ -qw
+    aw = Aw @ w_unc
+    ok = jnp.all((aw >= lw - feas_tol) & (aw <= uw + feas_tol))
+    if sw is not None:
+        sx = sw.S @ w_unc
+        ok &= jnp.all((sx >= sw.ls - feas_tol) & (sx <= sw.us + feas_tol))
+    if warm is None:
+        w0, y0 = w_unc, jnp.zeros(m, q.dtype)
+    else:
+        w0, y0 = warm.z / d, warm.dual
+    # an exact unconstrained minimiser starts the iterations at their fixed point
+    w0 = jnp.where(ok, w_unc, w0)
+    y0 = jnp.where(ok, 0.0, y0)
 
-    w_unc = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(Pw), -qw)
-    ok = _feasible(Aw, lw, uw, w_unc, feas_tol)
+    if method == "admm":
+        w, z, dual, done, iters = _admm(Pw, qw, rows, w0, y0, tol, maxiter, check_every,
+                                        rho, phases)
+        if polish:
+            wp, yp, good = _polish(Pw, qw, rows, w, z, dual, _POLISH_TOL)
+            # a polished point that passes the KKT checks is a solution whether or not
+            # the ADMM residuals reached tol (ADMM then only supplied the active set)
+            good &= ~ok
+            w, dual = jnp.where(good, wp, w), jnp.where(good, yp, dual)
+            done = done | good
+        status = jnp.where(ok | done, SOLVED, MAX_ITER)
+        w, dual = jnp.where(ok, w_unc, w), jnp.where(ok, 0.0, dual)
+        iters = jnp.where(ok, 0, iters)
+    else:
+        def run(_):
+            return _boxosqp(Pw, qw, Aw, lw, uw, w0, y0, tol, maxiter)
 
-    def admm(_):
-        # "cg" measured 3.3x faster than "lu" under vmap for these 16-variable QPs (LAPACK
-        # calls on tiny batched matrices are slow on CPU) at the same accuracy
-        solver = BoxOSQP(tol=tol, maxiter=maxiter, eq_qp_solve="cg",
-                         check_primal_dual_infeasability=False, jit=True)
-        if warm is None:
-            w0, y0 = w_unc, jnp.zeros(A.shape[0], q.dtype)
-        else:
-            w0, y0 = warm.z / d, warm.dual
-        init = solver.init_params(w0, (Pw, qw), Aw, (lw, uw))
-        init = init._replace(primal=(w0, jnp.clip(Aw @ w0, lw, uw)), dual_eq=y0)
-        sol, state = solver.run(init, params_obj=(Pw, qw), params_eq=Aw, params_ineq=(lw, uw))
-        return sol.primal[0], sol.dual_eq, state.status, state.iter_num
+        def exact(_):
+            return w_unc, jnp.zeros(m, q.dtype), jnp.asarray(SOLVED), jnp.asarray(0)
 
-    def exact(_):
-        return w_unc, jnp.zeros(A.shape[0], q.dtype), jnp.asarray(SOLVED), jnp.asarray(0)
-
-    # one problem: ADMM only when needed; under vmap this becomes a select of both
-    w, dual, status, iters = jax.lax.cond(ok, exact, admm, None)
-    return QPResult(z=w * d, dual=dual, status=status.astype(jnp.int32),
-                    iterations=iters.astype(jnp.int32), unconstrained=ok)
+        w, dual, status, iters = jax.lax.cond(ok, exact, run, None)
+    return QPResult(z=w * d, dual=dual, status=jnp.asarray(status).astype(jnp.int32),
+                    iterations=jnp.asarray(iters).astype(jnp.int32), unconstrained=ok)

@@ -1,5 +1,7 @@
 """LTV-MPC pieces: linearisation, condensation, and the QP against OSQP (C)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -101,19 +103,22 @@ def _mpc_qp(seed, weights):
                         u0)[:6]
 
 
-def test_constrained_mpc_qps_match_osqp():
-    """Real MPC QPs with active bounds (tuned weights) through BoxOSQP, vs OSQP (C).
+@pytest.mark.parametrize("method", ["admm", "boxosqp"])
+def test_constrained_mpc_qps_match_osqp(method):
+    """Real MPC QPs with active bounds (tuned weights), batched, vs OSQP (C).
 
-    Contract: a QP reported SOLVED is within 1e-3 deg of OSQP and feasible. Not all of
-    these converge within maxiter (measured 9 of 12: BoxOSQP's absolute stopping rule,
-    see qp.py); the closed loop holds the previous steer for those and counts them.
+    Contract: a QP reported SOLVED is within 1e-3 deg of OSQP and feasible. "admm"
+    (the default) solves all of them; jaxopt's BoxOSQP, kept for comparison, misses
+    some within maxiter (its absolute stopping rule, see qp.py).
     """
     qps = [_mpc_qp(s, mpc.TUNED) for s in range(12)]
     batch = [jnp.stack(v) for v in zip(*qps)]
-    res = jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5])))(*batch)
-    assert np.sum(~np.asarray(res.unconstrained)) >= 6  # most of them need ADMM
+    kw = dict(tol=1e-5, maxiter=4000) if method == "boxosqp" else {}
+    res = jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5], method=method, **kw)))(
+        *batch)
+    assert np.sum(~np.asarray(res.unconstrained)) >= 6  # most of them need iterations
     solved = np.asarray(res.status) == qp.SOLVED
-    assert solved.sum() >= 6
+    assert solved.sum() >= (12 if method == "admm" else 6)
     for i, (pm, q, am, lo, hi, _) in enumerate(qps):
         if not solved[i]:
             continue
@@ -123,6 +128,67 @@ def test_constrained_mpc_qps_match_osqp():
         az = np.asarray(am, np.float64) @ np.asarray(res.z[i], np.float64)
         tol = 1e-3 * units.deg(1.0)  # rows are in rad: a thousandth of a degree
         assert np.all(az >= np.asarray(lo) - tol) and np.all(az <= np.asarray(hi) + tol)
+
+
+def test_soft_rows_match_osqp_with_explicit_slacks():
+    """Soft rows (penalty eliminated in the ADMM prox) against OSQP solving the same
+    problem with explicit slack variables s_l, s_u >= 0:
+    min 1/2 z'Pz + q'z + sum w1 (s_l + s_u) + w2/2 (s_l^2 + s_u^2),
+    ls - s_l <= S z <= us + s_u, hard rows as they are."""
+    rng = np.random.default_rng(11)
+    n, m, k = 6, 6, 5
+    for trial in range(4):
+        g = rng.normal(size=(n, n))
+        pm = g @ g.T + 0.5 * np.eye(n)
+        q = 10.0 * rng.normal(size=n)
+        am = np.eye(n)[:m]
+        lo, hi = -np.ones(m), np.ones(m)
+        sm = rng.normal(size=(k, n))
+        ls, us = -0.3 * np.ones(k), 0.3 * np.ones(k)
+        w1 = np.full(k, 0.5 * trial)
+        w2 = np.full(k, 20.0)
+        soft = qp.Soft(*[jnp.asarray(v, jnp.float32) for v in (sm, ls, us, w1, w2)])
+        # polishing covers soft rows outside their bounds; a row held exactly at its
+        # bound by a linear penalty (w1 > 0) is left to ADMM, so ask it for more
+        tol = 1e-3 if trial == 0 else 1e-5
+        res = jax.jit(functools.partial(qp.solve, tol=tol))(
+            *[jnp.asarray(v, jnp.float32) for v in (pm, q, am, lo, hi)], soft=soft)
+        assert int(res.status) == qp.SOLVED
+        # explicit form: x = [z, s_l, s_u]
+        big_p = np.zeros((n + 2 * k,) * 2)
+        big_p[:n, :n] = pm
+        big_p[n:, n:] = np.diag(np.concatenate([w2, w2]))
+        big_q = np.concatenate([q, w1, w1])
+        rows = [np.hstack([am, np.zeros((m, 2 * k))]),
+                np.hstack([sm, np.eye(k), np.zeros((k, k))]),     # S z + s_l >= ls
+                np.hstack([sm, np.zeros((k, k)), -np.eye(k)]),    # S z - s_u <= us
+                np.hstack([np.zeros((2 * k, n)), np.eye(2 * k)])]  # s >= 0
+        big_a = np.vstack(rows)
+        big_l = np.concatenate([lo, ls, -np.inf * np.ones(k), np.zeros(2 * k)])
+        big_u = np.concatenate([hi, np.inf * np.ones(k), us, np.inf * np.ones(2 * k)])
+        ref_z = _osqp(big_p, big_q, big_a, big_l, big_u)[:n]
+        viol = np.maximum(sm @ ref_z - us, ls - sm @ ref_z)
+        if trial == 0:
+            assert viol.max() > 0.05  # the penalties are in play, not just the hard rows
+        np.testing.assert_allclose(np.asarray(res.z, np.float64), ref_z, atol=2e-4)
+
+
+def test_admm_shares_an_unbatched_row_matrix():
+    """Under vmap a row matrix shared by the batch gives the same answers as a copy per
+    problem (the MPC's hard rows depend only on its configuration)."""
+    qps = [_mpc_qp(s, mpc.TUNED) for s in range(4)]
+    batch = [jnp.stack(v) for v in zip(*qps)]
+    f = lambda *a: qp.solve(*a[:5], x_scale=a[5])  # noqa: E731
+    per = jax.jit(jax.vmap(f))(*batch)
+    shared = jax.jit(jax.vmap(f, in_axes=(0, 0, None, 0, 0, 0)))(*batch[:2], batch[2][0],
+                                                                   *batch[3:])
+    np.testing.assert_allclose(np.asarray(shared.z), np.asarray(per.z), atol=1e-6)
+
+
+def test_bad_method_is_refused():
+    pm, q, am, lo, hi, xs = _mpc_qp(0, mpc.TUNED)
+    with pytest.raises(ValueError, match="method"):
+        qp.solve(pm, q, am, lo, hi, method="simplex")
 
 
 def test_random_box_qps_match_osqp():

@@ -1,9 +1,10 @@
 """MPC QP and closed-loop throughput.
 
 1. The same fixed set of MPC QPs (random states near the paper scenario, paper and
-   candidate tuned weights; u and du bounds as rows) solved by our batched jaxopt
-   solve (``jax4wis.qp.solve`` under ``jit(vmap)``) and by OSQP (C) one QP at a time.
-   Accuracy is the first-move error against OSQP run to 1e-10 with polishing.
+   tuned weights; u and du bounds as rows) solved batched under ``jit(vmap)`` by
+   ``jax4wis.qp.solve`` (its ADMM default and jaxopt's BoxOSQP) and by OSQP (C) one QP
+   at a time. Accuracy is the first-move error (over the QPs each reports solved)
+   against OSQP run to 1e-10 with polishing.
 2. Closed-loop throughput (simulated scenario-seconds per wall-second) of
    ``closed_loop.simulate`` vmapped over scenarios, at several batch sizes.
 
@@ -71,23 +72,35 @@ def bench_qp(n, repeats):
     ref = np.stack([_osqp_solve(pm[i], q[i], a[i], lo[i], hi[i], 1e-10, True).x[:4]
                     for i in range(n)])
     mcfg = mpc.MPCConfig()  # the settings the closed loop solves with
-    solve = jax.jit(jax.vmap(lambda *args: qp.solve(*args[:5], x_scale=args[5], tol=mcfg.qp_tol,
-                                                    maxiter=mcfg.qp_maxiter)))
-    t0 = time.perf_counter()
-    res = jax.block_until_ready(solve(*qps))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
+    # the hard rows depend only on the MPC configuration: one matrix for the batch, as
+    # in the closed loop (checked, not assumed)
+    assert np.all(a == a[:1])
+    shared = list(qps[:2]) + [qps[2][0]] + list(qps[3:])
+    axes = (0, 0, None, 0, 0, 0)
+    variants = [("ADMM + polish (jax4wis.qp, batched, default)",
+                 dict(method="admm", tol=mcfg.qp_tol, maxiter=mcfg.qp_maxiter)),
+                ("jaxopt BoxOSQP (batched, equilibrated)",
+                 dict(method="boxosqp", tol=1e-5, maxiter=500))]
+    rows = []
+    for name, kw in variants:
+        solve = jax.jit(jax.vmap(lambda *args, kw=kw: qp.solve(*args[:5], x_scale=args[5], **kw),
+                                 in_axes=axes))
         t0 = time.perf_counter()
-        res = jax.block_until_ready(solve(*qps))
-        times.append(time.perf_counter() - t0)
-    err_jax = np.rad2deg(np.max(np.abs(np.asarray(res.z[:, :4], np.float64) - ref), axis=1))
-    rows = [{"solver": "jaxopt BoxOSQP (batched, ours)", "qps": n,
-             "us_per_qp": 1e6 * min(times) / n, "compile_s": round(first - min(times), 2),
-             "solved": int(np.sum(np.asarray(res.status) == qp.SOLVED)),
-             "unconstrained_exact": int(np.sum(np.asarray(res.unconstrained))),
-             "first_move_err_deg_max": float(err_jax.max()),
-             "first_move_err_deg_median": float(np.median(err_jax))}]
+        res = jax.block_until_ready(solve(*shared))
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = jax.block_until_ready(solve(*shared))
+            times.append(time.perf_counter() - t0)
+        err_jax = np.rad2deg(np.max(np.abs(np.asarray(res.z[:, :4], np.float64) - ref), axis=1))
+        ok = np.asarray(res.status) == qp.SOLVED
+        rows.append({"solver": name, "qps": n, "us_per_qp": 1e6 * min(times) / n,
+                     "compile_s": round(first - min(times), 2), "solved": int(ok.sum()),
+                     "unconstrained_exact": int(np.sum(np.asarray(res.unconstrained))),
+                     "first_move_err_deg_max": float(err_jax[ok].max()),
+                     "first_move_err_deg_median": float(np.median(err_jax[ok])),
+                     "iterations_max": int(np.max(np.asarray(res.iterations)))})
     for eps in (1e-3, 1e-5):
         t0 = time.perf_counter()
         sols = [_osqp_solve(pm[i], q[i], a[i], lo[i], hi[i], eps, False) for i in range(n)]
@@ -99,7 +112,8 @@ def bench_qp(n, repeats):
                      "solved": int(sum(s.info.status == "solved" for s in sols)),
                      "unconstrained_exact": None,
                      "first_move_err_deg_max": float(err.max()),
-                     "first_move_err_deg_median": float(np.median(err))})
+                     "first_move_err_deg_median": float(np.median(err)),
+                     "iterations_max": None})
     return rows
 
 
@@ -138,9 +152,9 @@ def main(argv=None):
     a = ap.parse_args(argv)
     qrows = bench_qp(a.qps, a.repeats)
     print(f"device: {jax.devices()[0].device_kind}, {os.cpu_count()} cpus, jax {jax.__version__}")
-    print(f"{'QP solver':58} {'us/QP':>9} {'solved':>7} {'err max deg':>12} {'err med deg':>12}")
+    print(f"{'QP solver':62} {'us/QP':>9} {'solved':>7} {'err max deg':>12} {'err med deg':>12}")
     for r in qrows:
-        print(f"{r['solver']:58} {r['us_per_qp']:9.1f} {r['solved']:7d} "
+        print(f"{r['solver']:62} {r['us_per_qp']:9.1f} {r['solved']:7d} "
               f"{r['first_move_err_deg_max']:12.2e} {r['first_move_err_deg_median']:12.2e}")
     lrows = bench_loop(a.batches, a.loop_seconds)
     print(f"{'batch':>6} {'compile s':>10} {'wall s':>8} {'scenario-s / wall-s':>20}")

@@ -50,8 +50,9 @@ class MPCConfig:
       slack_weight: soft-output penalty w_s d^2 on a violation d, w_s = slack_weight x
         P's mean diagonal.
       steer_mask: which wheels the MPC steers (FWS: (1, 1, 0, 0)).
-      qp_tol, qp_maxiter: ADMM tolerance and iteration cap on the equilibrated QP
-        (``qp.solve``).
+      qp_tol, qp_maxiter, qp_phases: ADMM tolerance, iteration cap and rho-update
+        points on the equilibrated QP (``qp.solve``); qp_rho, qp_rho_soft: its initial
+        step size without and with the soft output rows (``solve``).
     """
 
     dt: float = 0.01
@@ -64,8 +65,10 @@ class MPCConfig:
     slack_weight: float = 100.0
     steer_mask: tuple = (1.0, 1.0, 1.0, 1.0)
     qp_tol: float = 1e-3   # with polishing: first move within 1e-3 deg of OSQP (bench/mpc.py)
-    qp_maxiter: int = 1000
+    qp_maxiter: int = 300     # measured: at most 100 iterations without soft rows (bench/mpc.py)
     qp_phases: tuple = ()
+    qp_rho: float = 0.1
+    qp_rho_soft: float = 10.0  # stage with soft rows: at 0.1 ADMM stalled there (tests)
 
     def __post_init__(self):
         if not 0 < self.n_ctrl <= self.n_pred:
@@ -208,10 +211,23 @@ def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_pre
 
 
 def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
-    """One QP solve with the soft output rows. Returns (QPResult, soft_active: an
-    output row lies outside its bound at the solution, i.e. the slack was used)."""
-    res = qp.solve(p, q, a, lo, hi, x_scale=x_scale, warm=warm, soft=soft, tol=cfg.qp_tol,
-                   maxiter=cfg.qp_maxiter, phases=cfg.qp_phases)
+    """The MPC QP in two stages. Returns (QPResult, soft_active: an output row lies
+    outside its bound at the solution, i.e. the slack was used).
+
+    First without the soft output rows (their matrix is per problem, the hard rows are
+    shared by a batch: about 3x cheaper per iteration); then with them, warm-started
+    from that solution. Where the first solution keeps every output inside its bound it
+    is already optimal for the full problem, the second stage starts at its fixed point
+    and does no iterations, so a batch iterates only as long as its slowest problem
+    that needs the slack.
+    """
+    nh = a.shape[0]
+    kw = dict(x_scale=x_scale, tol=cfg.qp_tol, maxiter=cfg.qp_maxiter, phases=cfg.qp_phases)
+    warm_h = None if warm is None else warm._replace(dual=warm.dual[:nh])
+    res1 = qp.solve(p, q, a, lo, hi, warm=warm_h, rho=cfg.qp_rho, **kw)
+    start = res1._replace(dual=jnp.concatenate([res1.dual, jnp.zeros_like(soft.ls)]))
+    res = qp.solve(p, q, a, lo, hi, warm=start, soft=soft, rho=cfg.qp_rho_soft, **kw)
+    res = res._replace(iterations=res.iterations + res1.iterations)
     y = soft.S @ res.z
     scale = jnp.maximum(jnp.abs(soft.us - soft.ls), 1.0)
     active = jnp.any((y < soft.ls - 1e-6 * scale) | (y > soft.us + 1e-6 * scale))

@@ -10,20 +10,28 @@ in this module. Two methods:
 * ``"admm"`` (default): OSQP's ADMM algorithm (Stellato et al. 2020, Alg. 1) written for
   this problem size. The KKT matrix P + sigma I + A' diag(rho) A (n x n, n = 16 for the
   MPC) is inverted once per rho and reused by every iteration, so an iteration is two
-  small mat-vecs; rho adapts as in OSQP (checked every ``check_every`` iterations). A soft
+  small mat-vecs; rho is fixed (0.1 on the equilibrated problem unless given), or adapts
+by OSQP's rule after the iteration counts in ``phases``. Residuals are checked every
+``check_every`` iterations. A soft
   row's z-update is the proximal map of its penalty, so soft output bounds need no slack
   variables and one solve (the slack form stalled BoxOSQP, below).
 * ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. Measured
-  here (bench/mpc.py): its inner CG solve per iteration and an internal LU under vmap make
-  it about 20x slower per QP than "admm" at equal accuracy, and with the cost and rows
-  equilibrated its absolute stopping rule still failed on a quarter of the constrained
-  MPC QPs within 4000 iterations. jaxopt is unmaintained; the design card's "solved with
-  jaxopt" is kept as this option, not as the default (see bench/README.md).
+  here (bench/mpc.py, 1024 MPC QPs): 393-476 us per QP against 61-69 for "admm", with
+  600x the first-move error; its CG solve of the KKT system in every iteration, and
+  under vmap its step-size ``cond`` computing both branches, cost the time; with tight
+  bounds some MPC QPs never meet its absolute stopping rule (tests). jaxopt is
+  unmaintained; the design card's "solved with jaxopt" is kept as this option, not as
+  the default (see bench/README.md).
+
+The last ADMM point is polished (OSQP's polishing, repeated as a primal-dual
+active-set method): the active set is guessed, the equality-constrained problem solved,
+and the result kept only if it passes the KKT checks, which also certifies it when ADMM
+itself has not met ``tol``. Measured: first move within 1e-6 deg of OSQP at 1e-10.
 
 Both work on an equilibrated problem: variables scaled by ``x_scale`` (for the MPC, the
 steer-rate limit), the cost by the larger of P's mean diagonal and |q|_inf (as OSQP
-does), every row to unit norm. Both first try the unconstrained minimiser (one Cholesky
-solve): if it satisfies every row, it is the exact solution (about 80 % of MPC QPs) and
+does), every row to unit norm. Both first try the unconstrained minimiser (one small
+inverse): if it satisfies every row, it is the exact solution (about 80 % of MPC QPs) and
 is returned as SOLVED with zero iterations. Under vmap the iterations run until the
 slowest problem of the batch has converged (or ``maxiter``); converged problems are
 frozen. Callers must check ``status``.

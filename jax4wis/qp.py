@@ -16,7 +16,7 @@ by OSQP's rule after the iteration counts in ``phases``. Residuals are checked e
   row's z-update is the proximal map of its penalty, so soft output bounds need no slack
   variables and one solve (the slack form stalled BoxOSQP, below).
 * ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. Measured
-  here (bench/mpc.py, 1024 MPC QPs): 393-476 us per QP against 61-69 for "admm", with
+  here (bench/mpc.py, 1024 MPC QPs): 393-476 us per QP against 61-66 for "admm", with
   600x the first-move error; its CG solve of the KKT system in every iteration, and
   under vmap its step-size ``cond`` computing both branches, cost the time; with tight
   bounds some MPC QPs never meet its absolute stopping rule (tests). jaxopt is
@@ -206,7 +206,7 @@ def _admm(Pw, qw, rows, x0, y0, tol, maxiter, check_every, rho0, phases, sigma=1
     return x, z, y, done, it
 
 
-def _polish(Pw, qw, rows, x, z, y, tol, rounds=3, rho_p=1e4, delta=1e-7, n_refine=4):
+def _polish(Pw, qw, rows, x, z, y, tol, rounds=2, rho_p=1e4, delta=1e-7, n_refine=4):
     """Active-set refinement of a converged ADMM iterate (OSQP's polishing, repeated as
     a primal-dual active-set method). Each round guesses the active set from (x, y) (a
     hard row is active where y + (A x - b) points outside, a soft row is penalised
@@ -273,7 +273,8 @@ def _boxosqp(Pw, qw, Aw, lw, uw, w0, y0, tol, maxiter):
 
 
 def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1000,
-          feas_tol=1e-6, method="admm", check_every=10, rho=0.1, phases=(), polish=True):
+          feas_tol=1e-6, method="admm", check_every=10, rho=0.1, phases=(), polish=True,
+          polish_rounds=2):
     """Solve one dense QP (vmap for a batch).
 
     Args:
@@ -291,7 +292,8 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
       method: "admm" or "boxosqp" (module docstring).
       check_every, rho, phases: ADMM residual-check period, initial step size, and the
         iteration counts after which rho adapts (OSQP's rule).
-      polish: refine a converged ADMM solution on its active set (OSQP's polishing).
+      polish, polish_rounds: refine the ADMM point on its active set (OSQP's polishing),
+        with this many active-set rounds.
     Returns:
       QPResult.
     """
@@ -320,7 +322,7 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
         w, z, dual, done, iters = _admm(Pw, qw, rows, w0, y0, tol, maxiter, check_every,
                                         rho, phases)
         if polish:
-            wp, yp, good = _polish(Pw, qw, rows, w, z, dual, _POLISH_TOL)
+            wp, yp, good = _polish(Pw, qw, rows, w, z, dual, _POLISH_TOL, rounds=polish_rounds)
             # a polished point that passes the KKT checks is a solution whether or not
             # the ADMM residuals reached tol (ADMM then only supplied the active set)
             good &= ~ok

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 
 import jax
@@ -62,10 +63,22 @@ def main(argv=None):
               f"clearance {r['min_obstacle_clearance_m']:6.2f} m, left road {r['left_road']}, "
               f"QP not converged {r['qp_not_converged_steps']}/{n}")
 
+    # what the reference itself asks of the tires: a_y = v^2 kappa along the APF path
+    # (over the paper's 10 s, whatever --seconds is)
+    xd, yd = metrics.reference_path(scene, speed, 10.0, cfg.plant.control_dt)
+    a_y = speed**2 * np.abs(np.gradient(np.arctan(np.gradient(yd, xd)), xd))
+    lo, hi = 45.0, 85.0  # paper_scenario's default patch
+    demand = {name: float(a_y[sel].max()) for name, sel in (
+        ("before_patch", xd < lo), ("on_patch", (xd >= lo) & (xd < hi)),
+        ("after_patch", (xd >= hi) & (xd < speed * 10.0)))}
+    x_ref, y_ref = metrics.reference_path(scene, speed, a.seconds, cfg.plant.control_dt)
+    print("reference peak lateral acceleration [m/s^2]: "
+          + ", ".join(f"{k} {v:.2f}" for k, v in demand.items())
+          + f" (mu g on a 0.2 patch: {0.2 * params.g:.2f})")
+
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    x_ref, y_ref = metrics.reference_path(scene, speed, a.seconds, cfg.plant.control_dt)
     fig, axes = plt.subplots(len(a.mu_low), 1, figsize=(10, 3.2 * len(a.mu_low)), squeeze=False)
     for k, m in enumerate(a.mu_low):
         ax = axes[k, 0]
@@ -79,7 +92,6 @@ def main(argv=None):
         for e in (float(scene.edge_right), float(scene.edge_left)):
             ax.axhline(e, color="r", lw=0.8)
         if m < 0.85:
-            lo, hi = 45.0, 85.0  # paper_scenario's default patch
             ax.axvspan(lo, hi, color="c", alpha=0.15, label=f"mu = {m:g} patch")
         ax.set_ylim(float(scene.edge_right) - 3, float(scene.edge_left) + 3)
         ax.set_xlim(0, float(np.max(x_ref[x_ref <= speed * a.seconds])))
@@ -91,8 +103,10 @@ def main(argv=None):
     png = os.path.join(a.out, "mpc-weights.png")
     fig.savefig(png, dpi=110)
     with open(os.path.join(a.out, "mpc-weights.json"), "w") as f:
-        json.dump({"command": "python sim/mpc_weights.py " + " ".join(argv or []),
-                   "seconds": a.seconds, "wall_s": round(wall, 2), "runs": rows}, f, indent=1)
+        args = sys.argv[1:] if argv is None else argv
+        json.dump({"command": " ".join(["python sim/mpc_weights.py", *args]),
+                   "seconds": a.seconds, "wall_s": round(wall, 2),
+                   "reference_peak_lateral_acceleration_m_s2": demand, "runs": rows}, f, indent=1)
     print(f"-> {png}")
 
 

@@ -155,7 +155,7 @@ def _build_parser():
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     c = sub.add_parser("simulate", help="closed-loop path tracking (APF + MPC + DYC)",
                        description="Closed-loop obstacle avoidance over a low-friction patch: "
-                       "APF reference, LTV-MPC steering (jaxopt), sliding-mode DYC torque "
+                       "APF reference, LTV-MPC steering (batched ADMM QP), sliding-mode DYC torque "
                        "vectoring and a speed PI, on the truth plant. Writes results.json "
                        "(metrics with units in the key names, and the configuration) and PNG "
                        "figures. With --scenarios N, a batch of random scenarios in one "

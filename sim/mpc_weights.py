@@ -86,7 +86,8 @@ def main(argv=None):
         for i, (wn, _, mm) in enumerate(runs):
             if mm == m:
                 ax.plot(np.asarray(logs.x[i]), np.asarray(logs.y[i]), label=wn)
-        ox, ol, ow = float(scene.obstacle_x), float(scene.obstacle_length), float(scene.obstacle_width)
+        ox, ol = float(scene.obstacle_x), float(scene.obstacle_length)
+        ow = float(scene.obstacle_width)
         ax.add_patch(plt.Rectangle((ox - ol / 2, float(scene.obstacle_y) - ow / 2), ol, ow,
                                    color="0.5", alpha=0.6, label="obstacle"))
         for e in (float(scene.edge_right), float(scene.edge_left)):

@@ -43,7 +43,10 @@ class Scene:
     edge_right: jax.Array = _f(-1.75)  # [m] right road edge
     edge_left: jax.Array = _f(5.25)    # [m] left road edge
     a_obs: jax.Array = _f(0.25)        # [-] A_o, obstacle peak (fields are dimensionless)
-    sigma_x: jax.Array = _f(20.0)      # [m] obstacle field longitudinal spread (~50 m zone)
+    # [m] obstacle field longitudinal spread: 2 sigma_x = the paper's 50 m safety distance.
+    # 20 m gave a reference whose peak lateral acceleration (10.3 m/s^2) exceeds what a
+    # dry road gives (0.85 g = 8.3); 25 m asks 7.5 (sim/mpc_weights.py prints it)
+    sigma_x: jax.Array = _f(25.0)
     sigma_y: jax.Array = _f(1.0)       # [m] obstacle field lateral spread
     a_lane: jax.Array = _f(-0.25)      # [-] A_l < 0: a valley that keeps the ego lane
     sigma_lane: jax.Array = _f(2.0)    # [m] lane field spread

@@ -77,3 +77,29 @@ def test_bad_loop_config():
         closed_loop.LoopConfig(estimator="kalman")
     assert closed_loop.LoopConfig(controller="fws").mpc_config.steer_mask == (1.0, 1.0, 0.0, 0.0)
     assert closed_loop.LoopConfig(controller="4wis").mpc_config.steer_mask == (1.0,) * 4
+
+
+def test_paper_scenario_4wisd_dyc_clears_the_obstacle_and_stays_on_the_road():
+    """The paper's scene (80 km/h, obstacle at 60 m, mu 0.85 with a 0.2 patch over the
+    avoidance, and the dry road), 10 s, 4wisd-dyc with oracle forces and the oracle
+    friction bound. With the tuned weights: the paper's (the defaults) leave the road,
+    shown in docs/figures/mpc-weights.png. Margins measured here: 6 cm (dry) and 11 cm
+    (0.2) of box clearance; the APF reference itself leaves about 9 cm at its peak."""
+    from jax4wis.dyc import DYCConfig
+
+    cfg = closed_loop.LoopConfig(controller="4wisd-dyc", estimator="oracle",
+                                 dyc=DYCConfig(mu_mode="oracle"))
+    mus = (0.85, 0.2)
+    scen = jax.tree.map(lambda *v: jnp.stack(v),
+                        *[closed_loop.paper_scenario(mu_low=m) for m in mus])
+    n = 1000
+    logs = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(P, mpc.TUNED, sc, n, cfg)[1]))(scen)
+    one = closed_loop.paper_scenario()
+    for i, mu in enumerate(mus):
+        g = jax.tree.map(lambda v, i=i: np.asarray(v)[i], logs)
+        m = metrics.compute(g, one.scene, float(one.speed), P, 0.01, 10.0)
+        assert not m["collision"], (mu, m["min_obstacle_clearance_m"])
+        assert not m["left_road"], mu
+        assert m["max_departure_m"] < 0.5, (mu, m["max_departure_m"])
+        assert m["qp_not_converged_steps"] <= n // 100, (mu, m["qp_not_converged_steps"])
+        assert g.x[-1] > 200.0  # it kept going at about 80 km/h

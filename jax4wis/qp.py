@@ -16,7 +16,7 @@ by OSQP's rule after the iteration counts in ``phases``. Residuals are checked e
   row's z-update is the proximal map of its penalty, so soft output bounds need no slack
   variables and one solve (the slack form stalled BoxOSQP, below).
 * ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. Measured
-  here (bench/mpc.py, 1024 MPC QPs): 393-476 us per QP against 61-66 for "admm", with
+  here (bench/mpc.py, 1024 MPC QPs): 393-487 us per QP against 60-66 for "admm", with
   600x the first-move error; its CG solve of the KKT system in every iteration, and
   under vmap its step-size ``cond`` computing both branches, cost the time; with tight
   bounds some MPC QPs never meet its absolute stopping rule (tests). jaxopt is

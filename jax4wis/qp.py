@@ -17,7 +17,7 @@ by OSQP's rule after the iteration counts in ``phases``. Residuals are checked e
   variables and one solve (the slack form stalled BoxOSQP, below).
 * ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. Measured
   here (bench/mpc.py, 1024 MPC QPs): 393-487 us per QP against 60-66 for "admm", with
-  600x the first-move error; its CG solve of the KKT system in every iteration, and
+  some 600-1000x the first-move error; its CG solve of the KKT system in every iteration, and
   under vmap its step-size ``cond`` computing both branches, cost the time; with tight
   bounds some MPC QPs never meet its absolute stopping rule (tests). jaxopt is
   unmaintained; the design card's "solved with jaxopt" is kept as this option, not as

@@ -78,11 +78,10 @@ def open_loop(a, road, out_dir, title=""):
     plt.close(fig)
 
 
-def closed_loop(g, scene, road, x_ref, y_ref, out_dir, title=""):
-    """Figures of one closed-loop run: path, steer, torques, yaw rate, phase portrait, QP."""
+def scene_panel(ax, scene, road, x_ref, y_ref):
+    """Draw the friction patches, the obstacle box, the road edges and the APF reference
+    on a path axis (X [m] across, Y [m] up)."""
     plt = _plt()
-    t = g["t_s"]
-    fig, ax = plt.subplots(figsize=(11, 3.8))
     for k in range(np.size(road.patch_mu)):
         x0, x1 = float(np.ravel(road.patch_x0)[k]), float(np.ravel(road.patch_x1)[k])
         ax.axvspan(x0, x1, color="tab:blue", alpha=0.12,
@@ -94,6 +93,14 @@ def closed_loop(g, scene, road, x_ref, y_ref, out_dir, title=""):
     for e in (float(scene.edge_right), float(scene.edge_left)):
         ax.axhline(e, color="k", lw=1.5)
     ax.plot(x_ref, y_ref, "--", color="tab:green", label="APF reference")
+
+
+def closed_loop(g, scene, road, x_ref, y_ref, out_dir, title=""):
+    """Figures of one closed-loop run: path, steer, torques, yaw rate, phase portrait, QP."""
+    plt = _plt()
+    t = g["t_s"]
+    fig, ax = plt.subplots(figsize=(11, 3.8))
+    scene_panel(ax, scene, road, x_ref, y_ref)
     ax.plot(g["x"], g["y"], color="k", label="car")
     ax.set(xlabel="X [m]", ylabel="Y [m]", title=title, xlim=(0, max(g["x"].max(), 1.0)))
     ax.legend(fontsize=8, ncol=4)

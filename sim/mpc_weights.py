@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import closed_loop, metrics, mpc
+from jax4wis import closed_loop, metrics, mpc, plots
 from jax4wis.dyc import DYCConfig
 from jax4wis.params import VehicleParams
 
@@ -64,41 +64,33 @@ def main(argv=None):
               f"QP not converged {r['qp_not_converged_steps']}/{n}")
 
     # what the reference itself asks of the tires: a_y = v^2 kappa along the APF path
-    # (over the paper's 10 s, whatever --seconds is)
+    # (over the paper's 10 s, whatever --seconds is), before, on and after the patch
+    road = closed_loop.paper_scenario().road
+    lo, hi = float(np.ravel(road.patch_x0)[0]), float(np.ravel(road.patch_x1)[0])
     xd, yd = metrics.reference_path(scene, speed, 10.0, cfg.plant.control_dt)
     a_y = speed**2 * np.abs(np.gradient(np.arctan(np.gradient(yd, xd)), xd))
-    lo, hi = 45.0, 85.0  # paper_scenario's default patch
     demand = {name: float(a_y[sel].max()) for name, sel in (
         ("before_patch", xd < lo), ("on_patch", (xd >= lo) & (xd < hi)),
         ("after_patch", (xd >= hi) & (xd < speed * 10.0)))}
-    x_ref, y_ref = metrics.reference_path(scene, speed, a.seconds, cfg.plant.control_dt)
     print("reference peak lateral acceleration [m/s^2]: "
           + ", ".join(f"{k} {v:.2f}" for k, v in demand.items())
           + f" (mu g on a 0.2 patch: {0.2 * params.g:.2f})")
 
+    x_ref, y_ref = metrics.reference_path(scene, speed, a.seconds, cfg.plant.control_dt)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(len(a.mu_low), 1, figsize=(10, 3.2 * len(a.mu_low)), squeeze=False)
     for k, m in enumerate(a.mu_low):
         ax = axes[k, 0]
-        ax.plot(x_ref, y_ref, "k--", lw=1, label="APF reference")
+        plots.scene_panel(ax, scene, closed_loop.paper_scenario(mu_low=m).road, x_ref, y_ref)
         for i, (wn, _, mm) in enumerate(runs):
             if mm == m:
                 ax.plot(np.asarray(logs.x[i]), np.asarray(logs.y[i]), label=wn)
-        ox, ol = float(scene.obstacle_x), float(scene.obstacle_length)
-        ow = float(scene.obstacle_width)
-        ax.add_patch(plt.Rectangle((ox - ol / 2, float(scene.obstacle_y) - ow / 2), ol, ow,
-                                   color="0.5", alpha=0.6, label="obstacle"))
-        for e in (float(scene.edge_right), float(scene.edge_left)):
-            ax.axhline(e, color="r", lw=0.8)
-        if m < 0.85:
-            ax.axvspan(lo, hi, color="c", alpha=0.15, label=f"mu = {m:g} patch")
         ax.set_ylim(float(scene.edge_right) - 3, float(scene.edge_left) + 3)
         ax.set_xlim(0, float(np.max(x_ref[x_ref <= speed * a.seconds])))
-        ax.set_xlabel("X [m]")
-        ax.set_ylabel("Y [m]")
-        ax.set_title(f"4wisd-dyc, oracle forces, patch mu {m:g} (red: road edges)")
+        ax.set(xlabel="X [m]", ylabel="Y [m]",
+               title=f"4wisd-dyc, oracle forces, patch mu {m:g} (black: road edges)")
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     png = os.path.join(a.out, "mpc-weights.png")

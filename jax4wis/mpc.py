@@ -211,23 +211,16 @@ def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_pre
 
 
 def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
-    """The MPC QP in two stages. Returns (QPResult, soft_active: an output row lies
-    outside its bound at the solution, i.e. the slack was used).
+    """The MPC QP with its soft output rows. Returns (QPResult, soft_active: an output
+    row lies outside its bound at the solution, i.e. the slack was used).
 
-    First without the soft output rows (their matrix is per problem, the hard rows are
-    shared by a batch: about 3x cheaper per iteration); then with them, warm-started
-    from that solution. Where the first solution keeps every output inside its bound it
-    is already optimal for the full problem, the second stage starts at its fixed point
-    and does no iterations, so a batch iterates only as long as its slowest problem
-    that needs the slack.
+    ``qp.solve`` takes the hard rows first (their matrix is shared by a batch: about 3x
+    cheaper per iteration) and adds the soft rows warm-started from that solution, so a
+    batch iterates with them only as long as its slowest problem that needs the slack.
     """
-    nh = a.shape[0]
-    kw = dict(x_scale=x_scale, tol=cfg.qp_tol, maxiter=cfg.qp_maxiter, phases=cfg.qp_phases)
-    warm_h = None if warm is None else warm._replace(dual=warm.dual[:nh])
-    res1 = qp.solve(p, q, a, lo, hi, warm=warm_h, rho=cfg.qp_rho, **kw)
-    start = res1._replace(dual=jnp.concatenate([res1.dual, jnp.zeros_like(soft.ls)]))
-    res = qp.solve(p, q, a, lo, hi, warm=start, soft=soft, rho=cfg.qp_rho_soft, **kw)
-    res = res._replace(iterations=res.iterations + res1.iterations)
+    res = qp.solve(p, q, a, lo, hi, x_scale=x_scale, warm=warm, soft=soft, tol=cfg.qp_tol,
+                   maxiter=cfg.qp_maxiter, phases=cfg.qp_phases, rho=cfg.qp_rho,
+                   rho_soft=cfg.qp_rho_soft)
     y = soft.S @ res.z
     scale = jnp.maximum(jnp.abs(soft.us - soft.ls), 1.0)
     active = jnp.any((y < soft.ls - 1e-6 * scale) | (y > soft.us + 1e-6 * scale))

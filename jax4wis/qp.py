@@ -274,7 +274,7 @@ def _boxosqp(Pw, qw, Aw, lw, uw, w0, y0, tol, maxiter):
 
 def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1000,
           feas_tol=1e-6, method="admm", check_every=10, rho=0.1, phases=(), polish=True,
-          polish_rounds=2):
+          polish_rounds=2, rho_soft=None):
     """Solve one dense QP (vmap for a batch).
 
     Args:
@@ -284,7 +284,9 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
         (unbatched under vmap) is cheaper.
       x_scale: (n,) typical magnitude of each variable (equilibration); default 1.
       warm: optional QPResult of a neighbouring problem (its z and dual are reused).
-      soft: optional ``Soft`` rows ("admm" only).
+      soft: optional ``Soft`` rows ("admm" only). The problem is then solved in two
+        stages, hard rows only and then all rows warm-started from that solution
+        (``iterations`` counts both).
       tol: absolute and relative tolerance on the equilibrated residuals.
       maxiter: iteration cap.
       feas_tol: row tolerance (equilibrated rows have unit norm) for accepting the
@@ -292,6 +294,7 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
       method: "admm" or "boxosqp" (module docstring).
       check_every, rho, phases: ADMM residual-check period, initial step size, and the
         iteration counts after which rho adapts (OSQP's rule).
+      rho_soft: initial step size of the stage with soft rows (default ``rho``).
       polish, polish_rounds: refine the ADMM point on its active set (OSQP's polishing),
         with this many active-set rounds.
     Returns:
@@ -302,41 +305,55 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
     if soft is not None and method != "admm":
         raise ValueError("soft rows need method='admm'")
     d, (Pw, qw, Aw, lw, uw), sw = _equilibrate(P, q, A, l, u, x_scale, soft)
-    rows = _Rows(Aw, lw, uw, sw)
-    m = rows.size
+    rows_h = _Rows(Aw, lw, uw, None)
+    m_h = lw.shape[0]
     w_unc = spd_inverse(Pw) @ -qw
     aw = Aw @ w_unc
-    ok = jnp.all((aw >= lw - feas_tol) & (aw <= uw + feas_tol))
+    ok_h = jnp.all((aw >= lw - feas_tol) & (aw <= uw + feas_tol))
+    ok = ok_h
     if sw is not None:
         sx = sw.S @ w_unc
         ok &= jnp.all((sx >= sw.ls - feas_tol) & (sx <= sw.us + feas_tol))
     if warm is None:
-        w0, y0 = w_unc, jnp.zeros(m, q.dtype)
+        w0, y0 = w_unc, jnp.zeros(m_h, q.dtype)
     else:
-        w0, y0 = warm.z / d, warm.dual
+        w0, y0 = warm.z / d, warm.dual[:m_h]
     # an exact unconstrained minimiser starts the iterations at their fixed point
-    w0 = jnp.where(ok, w_unc, w0)
-    y0 = jnp.where(ok, 0.0, y0)
+    w0 = jnp.where(ok_h, w_unc, w0)
+    y0 = jnp.where(ok_h, 0.0, y0)
 
     if method == "admm":
-        w, z, dual, done, iters = _admm(Pw, qw, rows, w0, y0, tol, maxiter, check_every,
-                                        rho, phases)
-        if polish:
-            wp, yp, good = _polish(Pw, qw, rows, w, z, dual, _POLISH_TOL, rounds=polish_rounds)
-            # a polished point that passes the KKT checks is a solution whether or not
-            # the ADMM residuals reached tol (ADMM then only supplied the active set)
-            good &= ~ok
-            w, dual = jnp.where(good, wp, w), jnp.where(good, yp, dual)
-            done = done | good
-        status = jnp.where(ok | done, SOLVED, MAX_ITER)
-        w, dual = jnp.where(ok, w_unc, w), jnp.where(ok, 0.0, dual)
-        iters = jnp.where(ok, 0, iters)
+        def stage(rows, w0, y0, exact, rho_):
+            w, z, dual, done, iters = _admm(Pw, qw, rows, w0, y0, tol, maxiter, check_every,
+                                            rho_, phases)
+            if polish:
+                wp, yp, good = _polish(Pw, qw, rows, w, z, dual, _POLISH_TOL,
+                                       rounds=polish_rounds)
+                # a polished point that passes the KKT checks is a solution whether or
+                # not the ADMM residuals reached tol (ADMM then only supplied the
+                # active set)
+                good &= ~exact
+                w, dual = jnp.where(good, wp, w), jnp.where(good, yp, dual)
+                done = done | good
+            w, dual = jnp.where(exact, w_unc, w), jnp.where(exact, 0.0, dual)
+            return w, dual, exact | done, jnp.where(exact, 0, iters)
+
+        # hard rows first (their matrix may be shared by a batch); then, where there are
+        # soft rows, all rows warm-started from that solution: a problem whose soft rows
+        # hold there starts at its fixed point and does no iterations
+        w, dual, done, iters = stage(rows_h, w0, y0, ok_h, rho)
+        if sw is not None:
+            y_s = jnp.concatenate([dual, jnp.zeros_like(sw.ls)])
+            w, dual, done, it2 = stage(_Rows(Aw, lw, uw, sw), w, y_s, ok,
+                                       rho if rho_soft is None else rho_soft)
+            iters = iters + it2
+        status = jnp.where(done, SOLVED, MAX_ITER)
     else:
         def run(_):
             return _boxosqp(Pw, qw, Aw, lw, uw, w0, y0, tol, maxiter)
 
         def exact(_):
-            return w_unc, jnp.zeros(m, q.dtype), jnp.asarray(SOLVED), jnp.asarray(0)
+            return w_unc, jnp.zeros(m_h, q.dtype), jnp.asarray(SOLVED), jnp.asarray(0)
 
         w, dual, status, iters = jax.lax.cond(ok, exact, run, None)
     return QPResult(z=w * d, dual=dual, status=jnp.asarray(status).astype(jnp.int32),

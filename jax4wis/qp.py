@@ -11,10 +11,9 @@ in this module. Two methods:
   this problem size. The KKT matrix P + sigma I + A' diag(rho) A (n x n, n = 16 for the
   MPC) is inverted once per rho and reused by every iteration, so an iteration is two
   small mat-vecs; rho is fixed (0.1 on the equilibrated problem unless given), or adapts
-by OSQP's rule after the iteration counts in ``phases``. Residuals are checked every
-``check_every`` iterations. A soft
-  row's z-update is the proximal map of its penalty, so soft output bounds need no slack
-  variables and one solve (the slack form stalled BoxOSQP, below).
+  by OSQP's rule after the iteration counts in ``phases``. Residuals are checked every
+  ``check_every`` iterations. A soft row's z-update is the proximal map of its penalty,
+  so soft output bounds need no slack variables (the slack form stalled BoxOSQP, below).
 * ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. Measured
   here (bench/mpc.py, 1024 MPC QPs): 393-487 us per QP against 60-66 for "admm", with
   some 600-1000x the first-move error; its CG solve of the KKT system in every iteration, and

@@ -15,7 +15,7 @@ in this module. Two methods:
   ``check_every`` iterations. A soft row's z-update is the proximal map of its penalty,
   so soft output bounds need no slack variables (the slack form stalled BoxOSQP, below).
 * ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. Measured
-  here (bench/mpc.py, 1024 MPC QPs): 393-487 us per QP against 60-66 for "admm", with
+  here (bench/mpc.py, 1024 MPC QPs): 393-499 us per QP against 60-66 for "admm", with
   some 600-1000x the first-move error; its CG solve of the KKT system in every iteration, and
   under vmap its step-size ``cond`` computing both branches, cost the time; with tight
   bounds some MPC QPs never meet its absolute stopping rule (tests). jaxopt is

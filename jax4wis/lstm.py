@@ -1,0 +1,501 @@
+"""LSTM tire-force estimator (Section II-A): stacked LSTM + dense head, with a normaliser.
+
+Network, per layer l (inputs x_t = h_t of the layer below, x_t = normalised sensors for l = 0)::
+
+    z_t = x_t Wi + h_{t-1} Wh + b                 (4H,) pre-activations, gate order i f o g
+    i, f, o = sigmoid(z_i), sigmoid(z_f), sigmoid(z_o);   g = tanh(z_g)
+    c_t = f * c_{t-1} + i * g                     cell state
+    h_t = o * tanh(c_t)                           hidden state (output)
+    y_t = h_t^(L) Wy + by                         dense head -> normalised forces
+
+Symbols: H hidden units, L layers, n_in inputs, n_out targets. Raw inputs are SI (rad,
+rad/s, m/s^2, ...); outputs are tire forces in newtons in the wheel frame, in the order of
+``LSTMConfig.target_channels`` (default Fx FL..RR then Fy FL..RR). Normalisation is per
+channel: ``x_n = (x - x_mean) / x_std`` and ``y = y_n * y_std + y_mean``, with statistics of
+the training data saved beside the weights.
+
+Initialisation follows MATLAB's ``lstmLayer`` defaults (the paper trains in MATLAB):
+Glorot-uniform input weights, orthogonal recurrent weights, forget-gate bias 1, other
+biases 0; the head is a Flax ``Dense`` (LeCun-normal kernel, zero bias).
+
+Two implementations of one layer's sequence function, with identical forward values:
+``lstm_sequence`` (a ``jax.custom_vjp``: the forward scan saves gates and cell states; the
+backward scan carries only (dh, dc) and the weight gradients are formed after it as one
+matmul each over all time steps and batch rows) is what training uses, because on this
+CPU it was as fast as or faster than Flax's built-in cells where plain autodiff of the scan
+was slower (see ``bench/lstm.py``); ``lstm_sequence_reference`` is a plain ``lax.scan`` of
+:func:`lstm_cell`, differentiated by JAX, kept as the reference the tests compare against.
+
+In the closed loop the estimator runs one step per control period (:func:`step`), the carry
+kept in the loop state; the loop's rate must equal ``LSTMConfig.rate_hz``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization, struct
+
+from jax4wis import datagen, sensors
+
+FORMAT = "jax4wis-lstm"
+FORMAT_VERSION = 1
+_WEIGHTS = "weights.msgpack"
+_CONFIG = "config.json"
+_STD_FLOOR = 1e-6  # [SI] a channel whose std is below this carries no information: std 1
+
+
+def _all_channels():
+    return tuple(c for names in datagen.GROUPS.values() for c in names)
+
+
+@dataclasses.dataclass(frozen=True)
+class LSTMConfig:
+    """Estimator architecture and the sample rate it is trained and run at.
+
+    Attributes:
+      input_channels: data-set channel names fed to the network (default the paper's five
+        IMU signals, Table VI); any names of ``datagen.GROUPS`` except targets.
+      target_channels: channels estimated (default ``datagen.GROUPS["forces"]``:
+        fx_FL..fx_RR, fy_FL..fy_RR [N], wheel frame).
+      hidden: H, LSTM units per layer.
+      layers: L, stacked LSTM layers.
+      rate_hz: [Hz] sample rate of training data and of the loop that calls :func:`step`
+        (the closed loop runs at 100 Hz); must divide the plant's 1 kHz.
+    """
+    input_channels: tuple[str, ...] = sensors.IMU_CHANNELS
+    target_channels: tuple[str, ...] = datagen.GROUPS["forces"]
+    hidden: int = 64
+    layers: int = 2
+    rate_hz: float = 100.0
+
+    def __post_init__(self):
+        for name in ("input_channels", "target_channels"):
+            v = getattr(self, name)
+            if isinstance(v, str):
+                raise ValueError(f"{name}: want a sequence of channel names, got the string {v!r}")
+            object.__setattr__(self, name, tuple(v))
+            v = getattr(self, name)
+            if not v:
+                raise ValueError(f"{name}: need at least one channel")
+            if len(set(v)) != len(v):
+                raise ValueError(f"{name}: repeated channel in {v}")
+            unknown = [c for c in v if c not in _all_channels()]
+            if unknown:
+                raise ValueError(f"{name}: unknown channel(s) {unknown}; valid: "
+                                 f"{', '.join(_all_channels())}")
+        both = set(self.input_channels) & set(self.target_channels)
+        if both:
+            raise ValueError(f"channels cannot be both input and target: {sorted(both)}")
+        for name in ("hidden", "layers"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        datagen.config_for_rate(self.rate_hz)  # raises ValueError if 1 kHz / rate is no integer
+        object.__setattr__(self, "rate_hz", float(self.rate_hz))
+
+    @property
+    def n_in(self) -> int:
+        return len(self.input_channels)
+
+    @property
+    def n_out(self) -> int:
+        return len(self.target_channels)
+
+    def to_json(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "LSTMConfig":
+        return cls(**d)
+
+
+# ---------------------------------------------------------------------------------------
+# One LSTM layer: cell, reference scan, custom-VJP scan.  xs are time-major (T, B, n_in).
+
+def _split_act(z, hidden):
+    s = jax.nn.sigmoid(z[..., :3 * hidden])
+    return s, jnp.tanh(z[..., 3 * hidden:])
+
+
+def lstm_cell(wi, wh, b, carry, x):
+    """One step of one layer. carry = (h, c), each (..., H); x (..., n_in) -> (carry, h)."""
+    h, c = carry
+    hid = h.shape[-1]
+    s, g = _split_act(x @ wi + h @ wh + b, hid)
+    i, f, o = s[..., :hid], s[..., hid:2 * hid], s[..., 2 * hid:]
+    c = f * c + i * g
+    h = o * jnp.tanh(c)
+    return (h, c), h
+
+
+def lstm_sequence_reference(wi, wh, b, carry, xs):
+    """Plain ``lax.scan`` of :func:`lstm_cell`; xs (T, B, n_in) -> ((hT, cT), hs (T, B, H))."""
+    return jax.lax.scan(lambda cr, x: lstm_cell(wi, wh, b, cr, x), carry, xs)
+
+
+def _forward(wi, wh, b, carry, xs):
+    hid = wh.shape[0]
+    xp = xs @ wi + b  # input projection of all steps at once (one matmul)
+
+    def body(cr, xpt):
+        h, c = cr
+        s, g = _split_act(xpt + h @ wh, hid)
+        i, f, o = s[..., :hid], s[..., hid:2 * hid], s[..., 2 * hid:]
+        c = f * c + i * g
+        tc = jnp.tanh(c)
+        h = o * tc
+        return (h, c), (h, c, tc, s, g)
+
+    (h_t, c_t), (hs, cs, tcs, ss, gs) = jax.lax.scan(body, carry, xs=xp)
+    return ((h_t, c_t), hs), (hs, cs, tcs, ss, gs)
+
+
+@jax.custom_vjp
+def lstm_sequence(wi, wh, b, carry, xs):
+    """Same values as :func:`lstm_sequence_reference`, with a hand-written backward pass.
+
+    Args:
+      wi: (n_in, 4H) input weights; wh: (H, 4H) recurrent weights; b: (4H,) bias
+        (gate order i, f, o, g).
+      carry: (h0, c0), each (B, H).
+      xs: (T, B, n_in) inputs, time-major.
+    Returns:
+      ((hT, cT), hs) with hs (T, B, H).
+    """
+    return _forward(wi, wh, b, carry, xs)[0]
+
+
+def _fwd(wi, wh, b, carry, xs):
+    out, res = _forward(wi, wh, b, carry, xs)
+    return out, (wi, wh, carry, xs) + res
+
+
+def _bwd(res, cts):
+    wi, wh, (h0, c0), xs, hs, cs, tcs, ss, gs = res
+    (dh_t, dc_t), dhs = cts
+    hid = wh.shape[0]
+    c_prev = jnp.concatenate([c0[None], cs[:-1]], 0)
+    wh_t = wh.T
+
+    def body(cr, inp):
+        dh_next, dc_next = cr
+        dh_out, cp, tc, s, g = inp
+        i, f, o = s[..., :hid], s[..., hid:2 * hid], s[..., 2 * hid:]
+        dh = dh_out + dh_next
+        dc = dc_next + dh * o * (1.0 - tc * tc)
+        dz = jnp.concatenate([dc * g * i * (1.0 - i), dc * cp * f * (1.0 - f),
+                              dh * tc * o * (1.0 - o), dc * i * (1.0 - g * g)], -1)
+        return (dz @ wh_t, dc * f), dz
+
+    (dh0, dc0), dz = jax.lax.scan(body, (dh_t, dc_t), (dhs, c_prev, tcs, ss, gs), reverse=True)
+    h_prev = jnp.concatenate([h0[None], hs[:-1]], 0)
+    dz2 = dz.reshape(-1, dz.shape[-1])
+    d_wh = h_prev.reshape(-1, hid).T @ dz2          # all time steps in one matmul
+    d_wi = xs.reshape(-1, xs.shape[-1]).T @ dz2
+    d_b = dz2.sum(0)
+    d_xs = dz @ wi.T
+    return d_wi, d_wh, d_b, (dh0, dc0), d_xs
+
+
+lstm_sequence.defvjp(_fwd, _bwd)
+
+
+# ---------------------------------------------------------------------------------------
+# Flax modules
+
+def _orthogonal_blocks(key, shape, dtype=jnp.float32):
+    """(H, 4H): one orthogonal H x H block per gate (MATLAB's 'orthogonal' recurrent init)."""
+    hid = shape[0]
+    keys = jax.random.split(key, 4)
+    return jnp.concatenate([nn.initializers.orthogonal()(k, (hid, hid), dtype) for k in keys], 1)
+
+
+def _unit_forget_bias(key, shape, dtype=jnp.float32):
+    hid = shape[0] // 4
+    return jnp.zeros(shape, dtype).at[hid:2 * hid].set(1.0)
+
+
+class LSTMLayer(nn.Module):
+    """One LSTM layer; parameters ``wi`` (n_in, 4H), ``wh`` (H, 4H), ``b`` (4H,)."""
+    n_in: int
+    hidden: int
+
+    def setup(self):
+        self.wi = self.param("wi", nn.initializers.glorot_uniform(),
+                             (self.n_in, 4 * self.hidden))
+        self.wh = self.param("wh", _orthogonal_blocks, (self.hidden, 4 * self.hidden))
+        self.b = self.param("b", _unit_forget_bias, (4 * self.hidden,))
+
+    def __call__(self, carry, xs, custom_vjp=True):
+        f = lstm_sequence if custom_vjp else lstm_sequence_reference
+        return f(self.wi, self.wh, self.b, carry, xs)
+
+    def step(self, carry, x):
+        return lstm_cell(self.wi, self.wh, self.b, carry, x)
+
+
+class LSTMNet(nn.Module):
+    """Stacked LSTM + dense head on normalised signals. carry: ((h, c),) * layers."""
+    n_in: int
+    hidden: int
+    layers: int
+    n_out: int
+
+    def setup(self):
+        self.cells = [LSTMLayer(self.n_in if k == 0 else self.hidden, self.hidden)
+                      for k in range(self.layers)]
+        self.head = nn.Dense(self.n_out)
+
+    def __call__(self, carry, xs, custom_vjp=True):
+        """xs (T, B, n_in) time-major -> (carry, ys (T, B, n_out))."""
+        out = []
+        for cell, cr in zip(self.cells, carry):
+            cr, xs = cell(cr, xs, custom_vjp)
+            out.append(cr)
+        return tuple(out), self.head(xs)
+
+    def step(self, carry, x):
+        """x (..., n_in) -> (carry, y (..., n_out))."""
+        out = []
+        for cell, cr in zip(self.cells, carry):
+            cr, x = cell.step(cr, x)
+            out.append(cr)
+        return tuple(out), self.head(x)
+
+
+def network(config: LSTMConfig) -> LSTMNet:
+    return LSTMNet(config.n_in, config.hidden, config.layers, config.n_out)
+
+
+# ---------------------------------------------------------------------------------------
+# Normaliser and estimator
+
+@struct.dataclass
+class Normaliser:
+    x_mean: jax.Array   # (n_in,) [SI unit of each input channel]
+    x_std: jax.Array    # (n_in,) [same]
+    y_mean: jax.Array   # (n_out,) [N]
+    y_std: jax.Array    # (n_out,) [N]
+
+
+def identity_normaliser(config: LSTMConfig) -> Normaliser:
+    z = lambda n: jnp.zeros(n, jnp.float32)  # noqa: E731
+    o = lambda n: jnp.ones(n, jnp.float32)  # noqa: E731
+    return Normaliser(z(config.n_in), o(config.n_in), z(config.n_out), o(config.n_out))
+
+
+def fit_normaliser(chunks) -> Normaliser:
+    """Per-channel mean and std (float64 sums) of an iterable of ``(x (..., n_in),
+    y (..., n_out))`` chunks. A channel with std below 1e-6 (constant) gets std 1."""
+    n, sx, sxx, sy, syy = 0, 0.0, 0.0, 0.0, 0.0
+    for x, y in chunks:
+        x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
+        y = np.asarray(y, np.float64).reshape(-1, np.shape(y)[-1])
+        if len(x) != len(y):
+            raise ValueError(f"fit_normaliser: {len(x)} input rows but {len(y)} target rows")
+        if not (np.isfinite(x).all() and np.isfinite(y).all()):
+            raise ValueError("fit_normaliser: non-finite values in the data")
+        n += len(x)
+        sx, sxx = sx + x.sum(0), sxx + (x * x).sum(0)
+        sy, syy = sy + y.sum(0), syy + (y * y).sum(0)
+    if n == 0:
+        raise ValueError("fit_normaliser: no data")
+
+    def ms(s, ss):
+        m = s / n
+        sd = np.sqrt(np.maximum(ss / n - m * m, 0.0))
+        return jnp.asarray(m, jnp.float32), jnp.asarray(np.where(sd < _STD_FLOOR, 1.0, sd),
+                                                         jnp.float32)
+    return Normaliser(*ms(sx, sxx), *ms(sy, syy))
+
+
+@struct.dataclass
+class Estimator:
+    params: Any                 # Flax params of LSTMNet ({"params": ...})
+    norm: Normaliser            # statistics of the training data
+    config: LSTMConfig = struct.field(pytree_node=False)
+
+
+def init(key, config: LSTMConfig, norm: Normaliser | None = None) -> Estimator:
+    """Fresh estimator with random weights (MATLAB lstmLayer initialisers)."""
+    if not isinstance(config, LSTMConfig):
+        raise ValueError(f"config: want an LSTMConfig, got {type(config).__name__}")
+    carry = _zeros_carry(config, (1,), jnp.float32)
+    params = network(config).init(key, carry, jnp.zeros((1, config.n_in)), method=LSTMNet.step)
+    return Estimator(params=params, norm=norm or identity_normaliser(config), config=config)
+
+
+def _zeros_carry(config, batch_shape, dtype):
+    z = jnp.zeros(tuple(batch_shape) + (config.hidden,), dtype)
+    return tuple((z, z) for _ in range(config.layers))
+
+
+def init_carry(est: Estimator, batch_shape=()):
+    """Zero LSTM state: a tuple of ``layers`` pairs (h, c), each (*batch_shape, H)."""
+    dtype = est.params["params"]["cells_0"]["wh"].dtype
+    return _zeros_carry(est.config, batch_shape, dtype)
+
+
+def _check_last(x, n, what):
+    if np.ndim(x) < 1 or np.shape(x)[-1] != n:
+        raise ValueError(f"{what}: last axis must have {n} channels, got shape {np.shape(x)}")
+
+
+def step(est: Estimator, carry, x_raw):
+    """One time step on raw SI inputs.
+
+    Args:
+      carry: from :func:`init_carry` or the previous step.
+      x_raw: (..., n_in) [SI] sensor readings in ``config.input_channels`` order.
+    Returns:
+      (carry, y): y (..., n_out) [N] estimated forces, ``config.target_channels`` order.
+    """
+    _check_last(x_raw, est.config.n_in, "x_raw")
+    nm = est.norm
+    xn = (x_raw - nm.x_mean) / nm.x_std
+    carry, yn = network(est.config).apply(est.params, carry, xn, method=LSTMNet.step)
+    return carry, yn * nm.y_std + nm.y_mean
+
+
+def apply_normalised(params, config: LSTMConfig, carry, xs, custom_vjp=True):
+    """Network on normalised batch-major sequences: xs (B, T, n_in) -> (carry, ys (B, T, n_out)).
+
+    ``custom_vjp=False`` takes the plain-scan reference path (same values)."""
+    carry, ys = network(config).apply(params, carry, jnp.swapaxes(xs, 0, 1), custom_vjp)
+    return carry, jnp.swapaxes(ys, 0, 1)
+
+
+def predict(est: Estimator, xs_raw, carry=None, custom_vjp=True):
+    """Whole sequences from the zero state (or ``carry``), one ``lax.scan``.
+
+    Args:
+      xs_raw: (..., T, n_in) [SI] inputs.
+      carry: optional start state with batch shape ``xs_raw.shape[:-2]``.
+    Returns:
+      ys: (..., T, n_out) [N] estimated forces.
+    """
+    _check_last(xs_raw, est.config.n_in, "xs_raw")
+    if np.ndim(xs_raw) < 2:
+        raise ValueError(f"xs_raw: want (..., T, n_in), got shape {np.shape(xs_raw)}")
+    lead, (t, n) = np.shape(xs_raw)[:-2], np.shape(xs_raw)[-2:]
+    nm = est.norm
+    xn = ((xs_raw - nm.x_mean) / nm.x_std).reshape((-1, t, n))
+    if carry is None:
+        carry = init_carry(est, (xn.shape[0],))
+    else:
+        carry = jax.tree.map(lambda a: a.reshape((-1, a.shape[-1])), carry)
+    _, yn = apply_normalised(est.params, est.config, carry, xn, custom_vjp)
+    return (yn * nm.y_std + nm.y_mean).reshape(tuple(lead) + (t, est.config.n_out))
+
+
+# ---------------------------------------------------------------------------------------
+# Checkpoints
+
+def write_folder(path, files: dict):
+    """Write ``{name: bytes}`` as the folder ``path``, atomically: into a temporary sibling,
+    which replaces ``path`` only when every file is written and synced."""
+    path = os.path.abspath(path)
+    parent = os.path.dirname(path)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=".tmp-" + os.path.basename(path) + "-", dir=parent)
+    try:
+        for name, data in files.items():
+            with open(os.path.join(tmp, name), "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+        if os.path.exists(path):
+            trash = tmp + ".old"
+            os.rename(path, trash)
+            os.rename(tmp, path)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.rename(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _to_numpy(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def save(path, est: Estimator, extra: dict | None = None):
+    """Save weights, normaliser and config to the folder ``path`` (atomically).
+
+    Files: ``weights.msgpack`` (flax.serialization of params and normaliser) and
+    ``config.json`` (format, ``LSTMConfig``, the weights' sha256, and ``extra``, which
+    must be JSON-serialisable).
+    """
+    blob = serialization.msgpack_serialize(
+        {"params": _to_numpy(est.params), "norm": serialization.to_state_dict(_to_numpy(est.norm))})
+    meta = {"format": FORMAT, "version": FORMAT_VERSION, "config": est.config.to_json(),
+            "weights_sha256": hashlib.sha256(blob).hexdigest(), "extra": extra or {}}
+    try:
+        text = json.dumps(meta, indent=1, sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"extra: must be JSON-serialisable and finite: {e}") from None
+    write_folder(path, {_WEIGHTS: blob, _CONFIG: text.encode()})
+
+
+def _shapes(tree):
+    return jax.tree.map(lambda a: (tuple(np.shape(a)), str(np.asarray(a).dtype)), tree)
+
+
+def load(path):
+    """Load a folder written by :func:`save` -> ``(Estimator, extra)``.
+
+    Raises FileNotFoundError if the folder or a file is missing, ValueError (naming the file)
+    if a file is corrupt, from another format, or does not match its config.
+    """
+    cfg_path, w_path = os.path.join(path, _CONFIG), os.path.join(path, _WEIGHTS)
+    for p in (cfg_path, w_path):
+        if not os.path.isfile(p):
+            raise FileNotFoundError(f"LSTM checkpoint: missing file {p}")
+    try:
+        with open(cfg_path) as f:
+            meta = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{cfg_path}: corrupt (not JSON: {e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ValueError(f"{cfg_path}: not a {FORMAT} checkpoint")
+    if meta.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{cfg_path}: format version {meta.get('version')}, "
+                         f"this code reads {FORMAT_VERSION}")
+    try:
+        config = LSTMConfig.from_json(meta["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{cfg_path}: bad config: {e}") from None
+    with open(w_path, "rb") as f:
+        blob = f.read()
+    if hashlib.sha256(blob).hexdigest() != meta.get("weights_sha256"):
+        raise ValueError(f"{w_path}: corrupt (sha256 differs from the one in {cfg_path})")
+    try:
+        state = serialization.msgpack_restore(blob)
+    except Exception as e:  # msgpack raises several unrelated types on garbage
+        raise ValueError(f"{w_path}: corrupt (cannot decode msgpack: {e})") from None
+    template = init(jax.random.key(0), config)
+    want = {"params": _to_numpy(template.params),
+            "norm": serialization.to_state_dict(_to_numpy(template.norm))}
+    try:
+        ok = _shapes(state) == _shapes(want)
+    except Exception:
+        ok = False
+    if not ok:
+        raise ValueError(f"{w_path}: weights do not match the architecture in {cfg_path}")
+    params = jax.tree.map(jnp.asarray, state["params"])
+    norm = serialization.from_state_dict(template.norm, jax.tree.map(jnp.asarray, state["norm"]))
+    return Estimator(params=params, norm=norm, config=config), meta.get("extra", {})

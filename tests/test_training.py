@@ -1,0 +1,224 @@
+"""LSTM training: loss falls, kill + resume == uninterrupted, finished runs are no-ops,
+divergence and bad input are refused clearly, evaluate == NumPy RMSE, the script."""
+
+import dataclasses
+import importlib.util
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+from flax import serialization
+
+from jax4wis import datagen, lstm, training
+
+SECONDS, RATE, N_SCEN = 4.0, 100.0, 6   # 400 samples per scenario
+NET = lstm.LSTMConfig(hidden=12, rate_hz=RATE)
+# 5 training scenarios x 8 windows of 50 = 40 windows -> 10 iterations per epoch;
+# validation every 3 iterations falls mid-epoch, which exercises resuming inside an epoch
+CFG = training.TrainConfig(max_epochs=3, validation_frequency=3, mini_batch_size=4,
+                           sequence_length=50, initial_learning_rate=0.01, drop_period=2,
+                           drop_factor=0.5, lstm=NET, seed=1)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lstmdata")
+    datagen.generate(str(d), N_SCEN, SECONDS, RATE, seed=11, chunk=N_SCEN, progress=False)
+    return str(d)
+
+
+@pytest.fixture(scope="module")
+def full_run(data, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("full"))
+    return out, training.train(data, out, CFG, progress=False)
+
+
+def _rows(out):
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        return [{k: v for k, v in json.loads(line).items() if k != "wall_s"} for line in f]
+
+
+def _state_bytes(out):
+    with open(os.path.join(out, "state", "state.msgpack"), "rb") as f:
+        return f.read()
+
+
+def test_training_lowers_the_loss_and_writes_its_files(data, full_run):
+    out, s = full_run
+    assert s["finished"] and s["iterations"] == 30 == s["iterations_total"]
+    assert s["train_scenarios"] == 5 and s["val_scenarios"] == 1
+    rows = _rows(out)
+    assert [r["iteration"] for r in rows] == [3, 6, 9, 12, 15, 18, 21, 24, 27, 30]
+    assert [r["lr"] for r in rows] == [0.01] * 6 + [0.005] * 4  # epoch 2 drops (period 2)
+    assert rows[-1]["train_loss"] < 0.8 * rows[0]["train_loss"]
+    assert s["best_val_loss"] < 0.8 * rows[0]["val_loss"]
+    for name in ("learning_curves.png", "summary.json", "split.json", "train_config.json"):
+        assert os.path.isfile(os.path.join(out, name))
+    est, extra = lstm.load(os.path.join(out, "best"))
+    assert extra["iteration"] == s["best_iteration"]
+    ev = training.evaluate(est, data, json.load(open(os.path.join(out, "split.json")))["val"])
+    assert np.isclose(np.sqrt(np.mean(np.square(list(ev["rmse_N"].values())))),
+                      s["best_val_rmse_N"], rtol=1e-5)
+
+
+def test_resuming_a_finished_run_is_a_no_op(data, full_run):
+    out, s = full_run
+    before = (_rows(out), _state_bytes(out))
+    assert training.train(data, out, CFG, progress=False) == s
+    assert (_rows(out), _state_bytes(out)) == before
+
+
+class _Kill(Exception):
+    pass
+
+
+def test_killed_run_resumes_to_the_same_weights(data, full_run, tmp_path):
+    out_full, _ = full_run
+    out = str(tmp_path / "run")
+    seen = []
+
+    def kill_after_two(row):
+        seen.append(row["iteration"])
+        if len(seen) == 2:
+            raise _Kill
+    with pytest.raises(_Kill):
+        training.train(data, out, CFG, progress=False, on_validation=kill_after_two)
+    # a line logged after the last checkpoint (the kill came later) is dropped on resume
+    with open(os.path.join(out, "metrics.jsonl"), "a") as f:
+        f.write(json.dumps({"iteration": 99, "orphan": True}) + "\n")
+    s = training.train(data, out, CFG, progress=False)
+    assert s["finished"] and s["iterations"] == 30
+    assert _rows(out) == _rows(out_full)
+    assert _state_bytes(out) == _state_bytes(out_full)  # bit-identical params + Adam state
+
+
+def test_max_seconds_stops_resumably(data, full_run, tmp_path):
+    out_full, s_full = full_run
+    out = str(tmp_path / "run")
+    s = training.train(data, out, CFG, progress=False, max_seconds=0.0)
+    assert not s["finished"] and s["stopped"] == "max_seconds" and s["iterations"] == 1
+    s = training.train(data, out, CFG, progress=False)
+    assert s["finished"] and s["best_val_loss"] == s_full["best_val_loss"]
+    assert _rows(out) == _rows(out_full)
+    assert _state_bytes(out) == _state_bytes(out_full)
+
+
+def test_resume_with_another_config_is_refused(data, full_run):
+    out, _ = full_run
+    with pytest.raises(ValueError, match="another config"):
+        training.train(data, out, dataclasses.replace(CFG, seed=2), progress=False)
+
+
+def test_non_finite_loss_stops_with_a_clear_error(data, tmp_path):
+    out = str(tmp_path / "run")
+    bad = dataclasses.replace(CFG, initial_learning_rate=1e30, gradient_threshold=1e30)
+    with pytest.raises(training.TrainingDiverged, match="non-finite"):
+        training.train(data, out, bad, progress=False)
+    if os.path.isdir(os.path.join(out, "state")):  # whatever was checkpointed is finite
+        est = lstm.init(jax.random.key(0), NET)
+        tmpl = {"params": est.params, "opt_state": training._tx(1.0).init(est.params),
+                "norm": est.norm}
+        st = serialization.from_bytes(tmpl, _state_bytes(out))
+        assert all(np.isfinite(a).all() for a in jax.tree.leaves(st["params"]))
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(max_epochs=0), "max_epochs"), (dict(validation_frequency=2.5), "validation_frequency"),
+    (dict(gradient_threshold=-1.0), "gradient_threshold"),
+    (dict(initial_learning_rate=float("nan")), "initial_learning_rate"),
+    (dict(drop_factor=1.5), "drop_factor"), (dict(mini_batch_size=0), "mini_batch_size"),
+    (dict(sequence_length=True), "sequence_length"), (dict(val_fraction=1.0), "val_fraction"),
+    (dict(lstm={"hidden": 4}), "LSTMConfig"),
+])
+def test_bad_train_config_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(CFG, **kw)
+
+
+def test_bad_data_refused(data, tmp_path):
+    out = str(tmp_path / "run")
+    with pytest.raises(ValueError, match="1000 Hz"):
+        training.train(data, out, dataclasses.replace(
+            CFG, lstm=dataclasses.replace(NET, rate_hz=1000.0)), progress=False)
+    with pytest.raises(ValueError, match="fewer than the sequence length"):
+        training.train(data, out, dataclasses.replace(CFG, sequence_length=401), progress=False)
+    with pytest.raises(ValueError, match="fewer than one mini-batch"):
+        training.train(data, out, dataclasses.replace(CFG, sequence_length=400,
+                                                      mini_batch_size=8), progress=False)
+    with pytest.raises(ValueError, match="not a data set"):
+        training.train(str(tmp_path), out, CFG, progress=False)
+    est = lstm.init(jax.random.key(0), dataclasses.replace(NET, rate_hz=50.0))
+    with pytest.raises(ValueError, match="50 Hz"):
+        training.evaluate(est, data)
+
+
+def test_evaluate_equals_numpy_rmse(data, full_run):
+    out, _ = full_run
+    est, _ = lstm.load(os.path.join(out, "best"))
+    sel = [0, 2, 5]
+    ev = training.evaluate(est, data, sel, batch=2)  # 2 batches, the second padded
+    with open(os.path.join(data, "metadata.json")) as f:
+        meta = json.load(f)
+    names = meta["channels"]
+    assert len(meta["shards"]) == 1
+    sens = np.load(os.path.join(data, "shard_00000.sensors.npy"))[sel]
+    forces = np.load(os.path.join(data, "shard_00000.forces.npy"))[sel].astype(np.float64)
+    x = sens[..., [names["sensors"].index(c) for c in NET.input_channels]]
+    y_hat = np.asarray(jax.jit(lstm.predict)(est, x), np.float64)
+    rmse = np.sqrt(np.mean((y_hat - forces) ** 2, axis=(0, 1)))
+    for k, w in enumerate(("FL", "FR", "RL", "RR")):
+        assert np.isclose(ev["rmse_fx_N"][w], rmse[k], rtol=1e-5)
+        assert np.isclose(ev["rmse_fy_N"][w], rmse[4 + k], rtol=1e-5)
+    assert ev["scenarios"] == 3 and ev["samples"] == 3 * 400
+    with pytest.raises(ValueError, match="outside"):
+        training.evaluate(est, data, [6])
+
+
+def test_paper_config_and_schedule():
+    p = training.TrainConfig.paper()
+    assert (p.max_epochs, p.validation_frequency, p.gradient_threshold, p.initial_learning_rate,
+            p.drop_period, p.drop_factor, p.mini_batch_size, p.sequence_length) == (
+        508, 10, 0.886, 0.0039, 162, 0.386, 116, 6553)
+    assert p.lstm.rate_hz == 1000.0
+    p100 = training.TrainConfig.paper(rate_hz=100.0)
+    assert p100.sequence_length == 655 and p100.lstm.rate_hz == 100.0
+    assert p.learning_rate(161) == 0.0039 and np.isclose(p.learning_rate(162), 0.0039 * 0.386)
+    assert np.isclose(p.learning_rate(324), 0.0039 * 0.386 ** 2)
+    assert training.TrainConfig.from_json(json.loads(json.dumps(p.to_json()))) == p
+
+
+def _script():
+    path = os.path.join(os.path.dirname(__file__), "..", "train", "train_lstm.py")
+    spec = importlib.util.spec_from_file_location("train_lstm", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_script_help_and_bad_input(data, tmp_path, capsys):
+    mod = _script()
+    with pytest.raises(SystemExit) as e:
+        mod.main(["--help"])
+    assert e.value.code == 0 and "trainNetwork" in capsys.readouterr().out
+    for argv, match in [(["--data", str(tmp_path), "--out", "x"], "not a data set"),
+                        (["--data", data, "--out", "x", "--epochs", "zero"], "invalid int"),
+                        (["--data", data, "--out", "x", "--epochs", "0"], "max_epochs"),
+                        (["--data", data, "--out", "x", "--inputs", "yaw,bogus"], "bogus"),
+                        (["--out", "x"], "--data")]:
+        assert mod.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and match in err, err
+
+
+def test_script_trains(data, tmp_path, capsys):
+    out = str(tmp_path / "run")
+    argv = ["--data", data, "--out", out, "--epochs", "1", "--batch", "4", "--sequence-length",
+            "50", "--hidden", "12", "--seed", "1", "--lr", "0.01", "--validation-frequency",
+            "3", "--drop-period", "2", "--drop-factor", "0.5", "--no-progress"]
+    assert _script().main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["finished"] and summary["iterations"] == 10
+    assert set(summary["val_rmse_fy_N"]) == {"FL", "FR", "RL", "RR"}
+    assert os.path.isfile(os.path.join(out, "eval_val.json"))

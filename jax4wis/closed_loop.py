@@ -2,10 +2,20 @@
 
 One pure control step (100 Hz) of ``step`` runs, in order:
 
-1. the estimator: ``oracle`` (the plant's true tire forces and side-slip) or ``none``
-   (a linear-tire guess: F_x = T / R_e from the motor torques, F_y = C_i alpha_i with
-   the side-slip of eq. 21-22 (corrected, DESIGN.md section 4) integrated from those
-   forces). The EKF and the LSTM plug in here (estimators issue);
+1. the estimator of the tire forces and the lateral speed:
+   - ``oracle``: the plant's true tire forces and side-slip (an upper bound);
+   - ``none``: a linear-tire guess, F_x = T / R_e from the motor torques, F_y = C_i alpha_i,
+     with the side-slip of eq. 21-22 (corrected, DESIGN.md section 4) integrated from
+     those forces;
+   - ``ekf``: the 15-state EKF (``ekf.py``) on the nine measurements of Table V, with
+     the measured (actual) steer angles and motor torques as inputs; its own v_y;
+   - ``lstm``: the trained network (``lstm.py``) one step at a time on its input
+     channels (by default the five IMU signals of Table VI), its carry in the loop
+     state; side-slip by eq. 21-22 from its forces, as the paper does.
+   Sensor noise (``LoopConfig.noise_case``, Tables V and VI) is added to what the EKF
+   and the LSTM read, keyed by the scenario's ``noise_seed``; the MPC and DYC read
+   position, heading, speed and yaw rate noise-free (the paper adds noise to the
+   estimators' inputs only);
 2. the APF reference (phi, Y) over the MPC horizon from the car's position;
 3. the LTV-MPC steer angles (front only for ``fws``); a QP that did not converge
    holds the previous steer and is counted;
@@ -26,12 +36,15 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jax4wis import apf, dyc, mpc, qp, rollout, vehicle
-from jax4wis.params import PlantConfig, RoadParams, VehicleParams
+from jax4wis import apf, dyc, ekf, mpc, qp, rollout, sensors, vehicle
+from jax4wis.params import WHEELS, PlantConfig, RoadParams, VehicleParams
 from jax4wis.vehicle import Command, VehicleState
 
 CONTROLLERS = ("fws", "4wis", "4wisd-dyc")
-ESTIMATORS = ("oracle", "none")
+ESTIMATORS = ("oracle", "none", "ekf", "lstm")
+#: what an LSTM may read in the loop: the sensor channels, then the last commands
+LOOP_CHANNELS = sensors.CHANNELS + tuple(f"steer_cmd_{w}" for w in WHEELS) + tuple(
+    f"torque_cmd_{w}" for w in WHEELS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +54,9 @@ class LoopConfig:
     Attributes:
       controller: "fws" (MPC steers the front wheels), "4wis" (all four, no DYC),
         "4wisd-dyc" (all four plus DYC).
-      estimator: where the controllers' tire forces come from.
+      estimator: where the controllers' tire forces come from (``ESTIMATORS``).
+      noise_case: sensor-noise case 0 (none), 1 or 2 of Tables V (EKF) and VI (LSTM).
+      ekf: EKF settings (``estimator="ekf"``).
       plant: plant step and substeps (control period = plant.dt * plant.n_sub).
       mpc, dyc: controller settings.
       speed_kp: [1/s], speed_ki: [1/s^2] PI gains on the speed error (as accelerations).
@@ -56,12 +71,16 @@ class LoopConfig:
     speed_kp: float = 1.0
     speed_ki: float = 0.2
     integ_max: float = 5.0
+    noise_case: int = 0
+    ekf: ekf.EKFConfig = ekf.EKFConfig()
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller: one of {CONTROLLERS}, got {self.controller!r}")
         if self.estimator not in ESTIMATORS:
             raise ValueError(f"estimator: one of {ESTIMATORS}, got {self.estimator!r}")
+        if self.noise_case not in (0, 1, 2):
+            raise ValueError(f"noise_case: 0, 1 or 2, got {self.noise_case!r}")
         if abs(self.plant.control_dt - self.mpc.dt) > 1e-12:
             raise ValueError(f"mpc.dt {self.mpc.dt} must equal the control period "
                              f"{self.plant.control_dt}")
@@ -79,6 +98,7 @@ class Scenario:
     road: RoadParams      # friction map
     scene: apf.Scene      # obstacle and road geometry
     speed: jax.Array      # [m/s] initial and target speed
+    noise_seed: jax.Array = struct.field(default_factory=lambda: jnp.zeros((), jnp.int32))
 
 
 class Carry(NamedTuple):
@@ -87,7 +107,11 @@ class Carry(NamedTuple):
     warm: qp.QPResult     # shifted previous QP solution
     r_t: jax.Array        # [rad/s] lagged desired yaw rate (DYC)
     integ: jax.Array      # [m/s] PI integrator
-    beta_hat: jax.Array   # [rad] side-slip estimate (``none`` estimator)
+    beta_hat: jax.Array   # [rad] side-slip estimate (eq. 21-22: ``none``, ``lstm``)
+    torque_prev: jax.Array  # (4,) [N m] torque command of the last step
+    k: jax.Array          # control-step counter (keys the sensor noise)
+    ekf: object           # ekf.State for ``estimator="ekf"``, else ()
+    lstm: object          # the LSTM carry for ``estimator="lstm"``, else ()
 
 
 class Log(NamedTuple):
@@ -115,6 +139,7 @@ class Log(NamedTuple):
     fx_hat: jax.Array     # (4,) [N] estimated
     fy_hat: jax.Array
     mu: jax.Array         # (4,) friction under the tires
+    meas_skipped: jax.Array  # EKF steps so far with a non-finite measurement skipped
 
 
 def paper_scenario(speed=80.0 / 3.6, mu_low=0.2, patch=(45.0, 85.0), obstacle_x=60.0):
@@ -125,42 +150,105 @@ def paper_scenario(speed=80.0 / 3.6, mu_low=0.2, patch=(45.0, 85.0), obstacle_x=
                     speed=jnp.asarray(speed, jnp.result_type(float)))
 
 
-def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig) -> Carry:
+def _check_lstm(cfg: LoopConfig, lstm_est):
+    if cfg.estimator != "lstm":
+        return
+    if lstm_est is None:
+        raise ValueError("estimator 'lstm' needs trained weights: pass lstm_est "
+                         "(lstm.load(path)[0])")
+    lcfg = lstm_est.config
+    rate = 1.0 / cfg.plant.control_dt
+    if abs(lcfg.rate_hz - rate) > 1e-6 * rate:
+        raise ValueError(f"the LSTM was trained at {lcfg.rate_hz:g} Hz, the loop runs at "
+                         f"{rate:g} Hz: its sample rate must equal the rate it was trained at")
+    bad = [c for c in lcfg.input_channels if c not in LOOP_CHANNELS]
+    if bad:
+        raise ValueError(f"LSTM input channels {bad} are not available in the loop; "
+                         f"available: {', '.join(LOOP_CHANNELS)}")
+
+
+def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig, lstm_est=None) -> Carry:
+    _check_lstm(cfg, lstm_est)
     s0 = vehicle.initial_state(params, scen.speed)
     z = jnp.zeros((), s0.vx.dtype)
     warm = qp.QPResult(z=jnp.zeros(cfg.mpc.n_z, s0.vx.dtype),
                        dual=jnp.zeros(cfg.mpc.n_rows, s0.vx.dtype),
                        status=jnp.asarray(qp.SOLVED), iterations=jnp.asarray(0),
                        unconstrained=jnp.asarray(True))
+    est_ekf, est_lstm = (), ()
+    if cfg.estimator == "ekf":
+        zero4 = jnp.zeros(4, s0.vx.dtype)
+        out0 = vehicle.outputs(params, scen.road, s0, Command(zero4, zero4))
+        y0 = ekf.measurement_vector(sensors.measure(s0, out0))
+        est_ekf = ekf.init(params, cfg.ekf, y0, jnp.concatenate([s0.delta, s0.torque]))
+    elif cfg.estimator == "lstm":
+        from jax4wis import lstm
+        est_lstm = lstm.init_carry(lstm_est)
     return Carry(plant=s0, u_prev=jnp.zeros(4, s0.vx.dtype), warm=warm, r_t=z, integ=z,
-                 beta_hat=z)
+                 beta_hat=z, torque_prev=jnp.zeros(4, s0.vx.dtype),
+                 k=jnp.zeros((), jnp.int32), ekf=est_ekf, lstm=est_lstm)
 
 
-def _estimate(params, cfg, s, out, beta_hat):
-    """(fx_hat, fy_hat, beta_hat, vy_hat) from the configured estimator."""
+def sideslip_step(params: VehicleParams, beta, vx, r, delta, fx, fy, dt):
+    """One Euler step of the side-slip dynamics from tire forces (eq. 21, corrected,
+    DESIGN.md section 4): m v (dbeta/dt + r) = sum_i Fx_i sin(d_i - beta) +
+    Fy_i cos(d_i - beta), with v ~ vx. Returns (beta, vy = vx tan beta) (eq. 22)."""
+    vx = jnp.maximum(vx, 1.0)
+    d = delta - beta
+    beta_dot = jnp.sum(fx * jnp.sin(d) + fy * jnp.cos(d)) / (params.mass * vx) - r
+    beta = beta + dt * beta_dot
+    return beta, vx * jnp.tan(beta)
+
+
+def _readings(key, cfg: LoopConfig, consumer, s, out):
+    m = sensors.measure(s, out)
+    if cfg.noise_case == 0:
+        return m
+    return sensors.add_noise(key, m, sensors.noise_spec(consumer, cfg.noise_case))
+
+
+def _estimate(params, cfg, c: Carry, s, out, key, lstm_est):
+    """(fx_hat, fy_hat, beta_hat, vy_hat, ekf state, lstm carry) of the estimator."""
+    dt = cfg.plant.control_dt
     if cfg.estimator == "oracle":
         beta = jnp.arctan2(s.vy, jnp.maximum(s.vx, 1.0))
-        return out.fx, out.fy, beta, s.vy
+        return out.fx, out.fy, beta, s.vy, c.ekf, c.lstm
+    if cfg.estimator == "ekf":
+        y = ekf.measurement_vector(_readings(key, cfg, "ekf", s, out))
+        st = ekf.step(params, cfg.ekf, c.ekf, y, jnp.concatenate([s.delta, s.torque]), dt)
+        fx, fy = ekf.forces(st)
+        vx_hat = jnp.maximum(st.x[0], 1.0)
+        return fx, fy, jnp.arctan2(st.x[1], vx_hat), st.x[1], st, c.lstm
+    if cfg.estimator == "lstm":
+        from jax4wis import lstm
+        m = sensors.to_array(_readings(key, cfg, "lstm", s, out))
+        avail = jnp.concatenate([m, c.u_prev, c.torque_prev])
+        idx = [LOOP_CHANNELS.index(ch) for ch in lstm_est.config.input_channels]
+        carry, y = lstm.step(lstm_est, c.lstm, avail[jnp.asarray(idx)])
+        fx, fy = y[:4], y[4:8]
+        beta, vy = sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
+        return fx, fy, beta, vy, c.ekf, carry
     # "none": linear-tire guess driven by the known motor torques
     vx = jnp.maximum(s.vx, 1.0)
-    vy_hat = vx * jnp.tan(beta_hat)
-    c = jnp.stack([params.cf, params.cf, params.cr, params.cr])
+    vy_hat = vx * jnp.tan(c.beta_hat)
+    cst = jnp.stack([params.cf, params.cf, params.cr, params.cr])
     fx = s.torque / params.r_eff
-    fy = c * (s.delta - (vy_hat + params.wheel_x * s.r) / vx)
-    d = s.delta - beta_hat
-    beta_dot = jnp.sum(fx * jnp.sin(d) + fy * jnp.cos(d)) / (params.mass * vx) - s.r
-    beta_hat = beta_hat + cfg.plant.control_dt * beta_dot
-    return fx, fy, beta_hat, vx * jnp.tan(beta_hat)
+    fy = cst * (s.delta - (vy_hat + params.wheel_x * s.r) / vx)
+    beta, vy = sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
+    return fx, fy, beta, vy, c.ekf, c.lstm
 
 
 def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carry,
-         cfg: LoopConfig):
-    """One control period. Returns (Carry, Log)."""
+         cfg: LoopConfig, lstm_est=None):
+    """One control period. Returns (Carry, Log). ``lstm_est``: the trained estimator
+    (``lstm.load``) when ``cfg.estimator == "lstm"``."""
     s = c.plant
     dt = cfg.plant.control_dt
     zero4 = jnp.zeros(4, s.vx.dtype)
     out = vehicle.outputs(params, scen.road, s, Command(zero4, zero4))
-    fx_hat, fy_hat, beta_hat, vy_hat = _estimate(params, cfg, s, out, c.beta_hat)
+    key = jax.random.fold_in(jax.random.key(scen.noise_seed), c.k)
+    fx_hat, fy_hat, beta_hat, vy_hat, est_ekf, est_lstm = _estimate(
+        params, cfg, c, s, out, key, lstm_est)
 
     mcfg = cfg.mpc_config
     phi_r, y_r, _ = apf.local_path(scen.scene, s.x, s.y, s.vx, mcfg.n_pred, dt)
@@ -193,15 +281,16 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
               delta=s_next.delta, torque=s_next.torque, steer_cmd=u, torque_cmd=torque,
               r_des=r_des, mz=mz, y_ref=y_r[0], phi_ref=phi_r[0], qp_status=res.status,
               qp_iterations=res.iterations, soft_active=soft_active, fx=out.fx, fy=out.fy,
-              fx_hat=fx_hat, fy_hat=fy_hat, mu=out.mu)
+              fx_hat=fx_hat, fy_hat=fy_hat, mu=out.mu,
+              meas_skipped=est_ekf.skipped if cfg.estimator == "ekf" else jnp.zeros((), jnp.int32))
     carry = Carry(plant=s_next, u_prev=u, warm=mpc.shift(mcfg, res), r_t=r_t, integ=integ,
-                  beta_hat=beta_hat)
+                  beta_hat=beta_hat, torque_prev=torque, k=c.k + 1, ekf=est_ekf, lstm=est_lstm)
     return carry, log
 
 
 def simulate(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, n_steps: int,
-             cfg: LoopConfig):
+             cfg: LoopConfig, lstm_est=None):
     """Closed-loop run of ``n_steps`` control periods. Returns (final Carry, Log (T, ...))."""
     def body(c, _):
-        return step(params, weights, scen, c, cfg)
-    return jax.lax.scan(body, init(params, scen, cfg), None, length=n_steps)
+        return step(params, weights, scen, c, cfg, lstm_est)
+    return jax.lax.scan(body, init(params, scen, cfg, lstm_est), None, length=n_steps)

@@ -79,6 +79,20 @@ class EKFConfig:
     sigma: float = 0.4
     v_min: float = 1.0
 
+    @classmethod
+    def matched(cls, **kw) -> "EKFConfig":
+        """Covariances matched to the sensors instead of the paper's trial-and-error ones:
+        R = the Table V case-1 noise variances (SI), Q as printed for the speeds, yaw
+        rate and wheel speeds, and (100 N)^2 per step on every force (the printed 1 N^2
+        on Fx and 1e-3 N^2 on Fy let the forces move a few newtons per step).
+        Measured on 8 random 10 s scenarios at 100 Hz (noise-free, FL FR RL RR): Fx RMSE
+        195-202 -> 23-25 N; Fy 452/269/169/264 -> 598/383/249/204 N (the linear-tire
+        target dominates Fy, and ay is trusted less)."""
+        from jax4wis import sensors
+        std = measurement_vector(sensors.noise_spec("ekf", 1))
+        q = PAPER_Q[:7] + (1e4,) * 8
+        return cls(q_diag=q, r_diag=tuple(float(v) ** 2 for v in std), **kw)
+
     def __post_init__(self):
         for name, n in (("q_diag", N_X), ("r_diag", N_Y), ("p0_diag", N_X)):
             v = tuple(getattr(self, name))

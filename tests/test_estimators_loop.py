@@ -1,0 +1,88 @@
+"""Estimators inside the closed loop: EKF (and sensor noise), the LSTM seam, bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jax4wis import closed_loop, ekf, mpc, sensors, vehicle
+from jax4wis.params import VehicleParams
+
+P = VehicleParams()
+N = 200  # 2 s at 100 Hz: the avoidance manoeuvre has begun
+
+
+def _batch(seeds):
+    scen = closed_loop.paper_scenario(mu_low=0.2)
+    b = jax.tree.map(lambda v: jnp.stack([v] * len(seeds)), scen)
+    return b.replace(noise_seed=jnp.asarray(seeds, jnp.int32))
+
+
+def _run(estimator, noise_case, seeds):
+    cfg = closed_loop.LoopConfig(controller="4wis", estimator=estimator, noise_case=noise_case)
+    f = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(P, mpc.TUNED, sc, N, cfg)[1]))
+    return jax.tree.map(np.asarray, f(_batch(seeds)))
+
+
+@pytest.fixture(scope="module")
+def ekf_noisy():
+    return _run("ekf", 1, [0, 0, 1])
+
+
+@pytest.fixture(scope="module")
+def ekf_clean():
+    """A noise-free loop run, and beside it ekf.step on the readings of the loop's own
+    states (actual steer and torque as inputs), in one compiled scan."""
+    cfg = closed_loop.LoopConfig(controller="4wis", estimator="ekf")
+    scen = closed_loop.paper_scenario(mu_low=0.2)
+
+    def body(carry, _):
+        c, st = carry
+        s = c.plant
+        z4 = jnp.zeros(4)
+        y = ekf.measurement_vector(sensors.measure(
+            s, vehicle.outputs(P, scen.road, s, vehicle.Command(z4, z4))))
+        st = ekf.step(P, cfg.ekf, st, y, jnp.concatenate([s.delta, s.torque]), 0.01)
+        c, log = closed_loop.step(P, mpc.TUNED, scen, c, cfg)
+        fx, fy = ekf.forces(st)
+        return (c, st), (log, fx, fy, jnp.arctan2(st.x[1], jnp.maximum(st.x[0], 1.0)))
+
+    def run():
+        c0 = closed_loop.init(P, scen, cfg)
+        return jax.lax.scan(body, (c0, c0.ekf), None, length=N)[1]
+    return jax.tree.map(np.asarray, jax.jit(run)())
+
+
+def test_ekf_in_the_loop_is_the_filter_on_the_loop_measurements(ekf_clean):
+    log, fx, fy, beta = ekf_clean
+    np.testing.assert_allclose(log.fx_hat, fx, rtol=1e-4, atol=0.05)
+    np.testing.assert_allclose(log.fy_hat, fy, rtol=1e-4, atol=0.05)
+    np.testing.assert_allclose(log.beta_hat, beta, rtol=1e-4, atol=1e-7)
+
+
+def test_ekf_in_a_noisy_loop_stays_finite_and_near_the_side_slip(ekf_noisy):
+    """2 s of the paper scene with Table V case-1 noise. Measured: side-slip within
+    4.8 deg of the truth; forces off by 100 N (Fx) and 2-5 kN (Fy) against 2-3.5 kN
+    RMS true Fy, since the EKF's linear tire meets a plant at large slip."""
+    log = ekf_noisy
+    for leaf in log:
+        assert np.isfinite(np.asarray(leaf, np.float64)).all()
+    assert (log.meas_skipped == 0).all()
+    assert np.abs(log.beta_hat - log.beta).max() < np.deg2rad(6.0)
+
+
+def test_sensor_noise_is_keyed_by_the_scenario_seed(ekf_noisy, ekf_clean):
+    log, clean = ekf_noisy, ekf_clean[0]
+    np.testing.assert_array_equal(log.fx_hat[0], log.fx_hat[1])
+    assert np.abs(log.fx_hat[0] - log.fx_hat[2]).max() > 1.0
+    assert np.abs(clean.fx_hat - log.fx_hat[0]).max() > 1.0
+
+
+def test_estimator_settings_are_checked():
+    with pytest.raises(ValueError, match="noise_case"):
+        closed_loop.LoopConfig(noise_case=3)
+    with pytest.raises(ValueError, match="estimator"):
+        closed_loop.LoopConfig(estimator="ukf")
+    cfg = closed_loop.LoopConfig(estimator="lstm")
+    with pytest.raises(ValueError, match="trained weights"):
+        closed_loop.init(P, closed_loop.paper_scenario(), cfg)

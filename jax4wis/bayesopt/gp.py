@@ -1,0 +1,271 @@
+"""Gaussian-process surrogate: Matern-5/2 ARD kernel, MAP hyperparameters, posterior.
+
+Model on the unit cube (inputs ``u`` in [0, 1]^D) with standardised outputs ``y``:
+
+    f ~ GP(0, k),  y_i = f(u_i) + e_i,  e_i ~ N(0, s_n^2)
+    k(u, u') = s_f^2 (1 + sqrt5 r + 5/3 r^2) exp(-sqrt5 r),
+    r^2 = sum_d (u_d - u'_d)^2 / l_d^2
+
+Symbols: ``l`` (D,) [unit-cube] length scales (ARD), ``s_f^2`` [-] signal variance,
+``s_n^2`` [-] noise variance (both in standardised-y units).
+
+Hyperparameters maximise  ln p(y | theta) + ln p(theta)  with log-normal priors:
+
+* ``ln l_d ~ N(sqrt2 + ln(D)/2, sqrt3)``: the dimension-scaled prior of Hvarfner,
+  Hellsten & Nardi (2024, "Vanilla Bayesian optimization performs great in high
+  dimensions", the BoTorch default); longer length scales in more dimensions keep the
+  model from overfitting. A floor ``l >= lengthscale_floor`` bounds the wiggliness.
+* ``ln s_f^2 ~ N(0, 1)`` (standardised outputs have unit variance).
+* noise: fixed ``noise_floor`` (deterministic objectives) or ``ln s_n^2 ~ N(-4, 1)``
+  bounded below by ``noise_floor`` (noisy objectives).
+
+Every hyperparameter lives in a box through ``ln v = ln lo + (ln hi - ln lo)
+sigmoid(raw)``: the optimiser is unconstrained, the model never leaves the box. The
+noise floor (1e-6 of the output variance, float64) is also the Cholesky jitter: with
+it, K's smallest eigenvalue is >= 1e-6 s_f^2 even for duplicate points, a condition
+number float64 factorises comfortably (tested with repeated and near-duplicate
+points), so no escalation loop (which would not differentiate) is needed.
+
+Fixed-size arrays: data are padded to a bucket size ``N`` with ``mask``; padded rows
+and columns of K are the identity and padded targets are 0, so they add nothing to the
+likelihood or the posterior and one compilation serves every ``n <= N``.
+
+All functions expect float64 inputs: call them inside ``jax.enable_x64(True)`` (the
+``Optimizer`` does; global configuration is left untouched).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+SQRT5 = math.sqrt(5.0)
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclasses.dataclass(frozen=True)
+class GPConfig:
+    """GP model and fit settings.
+
+    Attributes:
+      deterministic: True fixes the noise at ``noise_floor`` (exact objectives);
+        False fits it under the log-normal prior (noisy objectives).
+      noise_floor: [-] smallest noise variance (standardised y); the jitter.
+      noise_max: [-] largest noise variance for noisy objectives.
+      noise_prior: (loc, scale) of ln s_n^2 (noisy objectives only).
+      lengthscale_floor: [unit cube] smallest length scale.
+      lengthscale_max: [unit cube] largest length scale (a dimension that matters
+        nothing ends up here).
+      signal_bounds: [-] (lo, hi) of s_f^2.
+      n_screen: random starts (around the prior centre) scored before fitting.
+      n_restarts: L-BFGS runs at once (vmapped), from the best-scored starts.
+      n_steps: L-BFGS iterations per run.
+      linesearch: "backtracking" (cheaper per step) or "zoom" (optax's default).
+    """
+
+    deterministic: bool = True
+    noise_floor: float = 1e-6
+    noise_max: float = 1.0
+    noise_prior: tuple = (-4.0, 1.0)
+    lengthscale_floor: float = 0.01
+    lengthscale_max: float = 100.0
+    signal_bounds: tuple = (0.05, 20.0)
+    n_screen: int = 32
+    n_restarts: int = 2
+    n_steps: int = 20
+    linesearch: str = "backtracking"
+
+    def __post_init__(self):
+        if not 0 < self.noise_floor < self.noise_max:
+            raise ValueError("need 0 < noise_floor < noise_max")
+        if not 0 < self.lengthscale_floor < self.lengthscale_max:
+            raise ValueError("need 0 < lengthscale_floor < lengthscale_max")
+        if not 0 < self.signal_bounds[0] < self.signal_bounds[1]:
+            raise ValueError("need 0 < signal_bounds[0] < signal_bounds[1]")
+        if not 1 <= self.n_restarts <= self.n_screen + 2 or self.n_steps < 1:
+            raise ValueError("need 1 <= n_restarts <= n_screen + 2 and n_steps >= 1")
+        if self.linesearch not in ("backtracking", "zoom"):
+            raise ValueError(f"linesearch must be 'backtracking' or 'zoom', "
+                             f"got {self.linesearch!r}")
+
+
+class GPParams(NamedTuple):
+    """Constrained hyperparameters."""
+
+    lengthscale: jax.Array  # (D,) [unit cube] ARD length scales l
+    signal_var: jax.Array   # () [-] s_f^2
+    noise_var: jax.Array    # () [-] s_n^2
+
+
+class GPData(NamedTuple):
+    """Training data, padded to a bucket size N."""
+
+    x: jax.Array     # (N, D) [unit cube] inputs u; padded rows arbitrary (0)
+    y: jax.Array     # (N,) [-] standardised targets; padded entries 0
+    mask: jax.Array  # (N,) bool: True for real observations
+
+
+class Posterior(NamedTuple):
+    """What prediction needs: factor of K and the weights alpha = K^-1 y."""
+
+    params: GPParams
+    x: jax.Array      # (N, D) training inputs
+    mask: jax.Array   # (N,) bool
+    chol: jax.Array   # (N, N) lower Cholesky factor of K + s_n^2 I (padded: identity)
+    alpha: jax.Array  # (N,) K^-1 y
+
+
+def matern52(x1, x2, lengthscale, signal_var):
+    """(n1, n2) Matern-5/2 ARD covariance between (n1, D) and (n2, D) inputs."""
+    d = (x1[:, None, :] - x2[None, :, :]) / lengthscale
+    r2 = jnp.sum(d * d, axis=-1)
+    # sqrt has an infinite derivative at 0: the double-where keeps gradients finite
+    # (k is flat in r at r = 0, so the true derivative there is 0).
+    pos = r2 > 0
+    r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
+    return signal_var * (1.0 + SQRT5 * r + (5.0 / 3.0) * r2) * jnp.exp(-SQRT5 * r)
+
+
+def _box(raw, lo, hi):
+    """Value in [lo, hi], log-uniform in sigmoid(raw)."""
+    return jnp.exp(math.log(lo) + (math.log(hi) - math.log(lo)) * jax.nn.sigmoid(raw))
+
+
+def _unbox(v, lo, hi):
+    t = (jnp.log(v) - math.log(lo)) / (math.log(hi) - math.log(lo))
+    t = jnp.clip(t, 1e-6, 1 - 1e-6)
+    return jnp.log(t) - jnp.log1p(-t)
+
+
+def constrain(raw, cfg: GPConfig) -> GPParams:
+    """GPParams from the unconstrained (D + 2,) vector [raw_l (D), raw_sf2, raw_sn2]."""
+    dim = raw.shape[0] - 2
+    ls = _box(raw[:dim], cfg.lengthscale_floor, cfg.lengthscale_max)
+    sf2 = _box(raw[dim], *cfg.signal_bounds)
+    if cfg.deterministic:
+        sn2 = jnp.asarray(cfg.noise_floor, raw.dtype)
+    else:
+        sn2 = _box(raw[dim + 1], cfg.noise_floor, cfg.noise_max)
+    return GPParams(ls, sf2, sn2)
+
+
+def prior_centre(dim: int, cfg: GPConfig):
+    """(D + 2,) raw vector at the prior medians (clipped into the boxes)."""
+    ls = jnp.full((dim,), math.exp(math.sqrt(2.0) + 0.5 * math.log(dim)))
+    ls = jnp.clip(ls, cfg.lengthscale_floor, cfg.lengthscale_max)
+    return jnp.concatenate([_unbox(ls, cfg.lengthscale_floor, cfg.lengthscale_max),
+                            _unbox(jnp.ones(1), *cfg.signal_bounds),
+                            _unbox(jnp.full((1,), math.exp(cfg.noise_prior[0])),
+                                   cfg.noise_floor, cfg.noise_max)])
+
+
+def log_prior(p: GPParams, cfg: GPConfig):
+    """Sum of log-normal log densities (in the log variables, constants dropped)."""
+    dim = p.lengthscale.shape[0]
+    mu, sd = math.sqrt(2.0) + 0.5 * math.log(dim), math.sqrt(3.0)
+    lp = -0.5 * jnp.sum(((jnp.log(p.lengthscale) - mu) / sd) ** 2)
+    lp = lp - 0.5 * jnp.log(p.signal_var) ** 2
+    if not cfg.deterministic:
+        loc, sc = cfg.noise_prior
+        lp = lp - 0.5 * ((jnp.log(p.noise_var) - loc) / sc) ** 2
+    return lp
+
+
+def _gram(p: GPParams, data: GPData):
+    n = data.x.shape[0]
+    k = matern52(data.x, data.x, p.lengthscale, p.signal_var) + p.noise_var * jnp.eye(n)
+    both = data.mask[:, None] & data.mask[None, :]
+    return jnp.where(both, k, jnp.eye(n, dtype=k.dtype))
+
+
+def log_marginal_likelihood(p: GPParams, data: GPData):
+    """ln N(y | 0, K + s_n^2 I) over the unmasked observations."""
+    chol = jnp.linalg.cholesky(_gram(p, data))
+    y = jnp.where(data.mask, data.y, 0.0)
+    a = jax.scipy.linalg.cho_solve((chol, True), y)
+    n_obs = jnp.sum(data.mask)
+    return (-0.5 * jnp.dot(y, a) - jnp.sum(jnp.log(jnp.diag(chol)))
+            - 0.5 * n_obs * LOG_2PI)
+
+
+def neg_log_posterior(raw, data: GPData, cfg: GPConfig):
+    """Objective minimised by ``fit``: -(ln p(y | theta) + ln p(theta)) per observation."""
+    p = constrain(raw, cfg)
+    n_obs = jnp.maximum(jnp.sum(data.mask), 1)
+    return -(log_marginal_likelihood(p, data) + log_prior(p, cfg)) / n_obs
+
+
+def _lbfgs(f, x0, n_steps, linesearch="zoom"):
+    if linesearch == "zoom":
+        opt = optax.lbfgs()
+    else:
+        opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=12, store_grad=True))
+    value_and_grad = optax.value_and_grad_from_state(f)
+
+    def step(carry, _):
+        x, state = carry
+        value, grad = value_and_grad(x, state=state)
+        updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=f)
+        return (optax.apply_updates(x, updates), state), None
+
+    (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), None, length=n_steps)
+    return x, f(x)
+
+
+def fit(key, data: GPData, cfg: GPConfig, warm=None):
+    """MAP hyperparameters: screen many starts, then L-BFGS from the best few at once.
+
+    The prior centre, ``warm`` (the previous proposal's fit, when given) and
+    ``cfg.n_screen`` random draws around the prior centre are scored in one batch;
+    the ``cfg.n_restarts`` best run ``cfg.n_steps`` L-BFGS iterations (vmapped) and the
+    best result is kept.
+
+    Args:
+      key: PRNG key for the random starts.
+      data: padded training data, float64.
+      warm: optional (D + 2,) raw vector to start from (e.g. the last fit).
+    Returns:
+      (GPParams, raw (D + 2,), objective value of the best start).
+    """
+    dim = data.x.shape[1]
+    centre = prior_centre(dim, cfg).astype(data.x.dtype)
+    warm = centre if warm is None else warm.astype(data.x.dtype)
+    noise = jax.random.normal(key, (cfg.n_screen, dim + 2), data.x.dtype)
+    pool = jnp.concatenate([warm[None], centre[None], centre[None] + 1.5 * noise], axis=0)
+    f = lambda raw: neg_log_posterior(raw, data, cfg)  # noqa: E731
+    scores = jax.vmap(f)(pool)
+    scores = jnp.where(jnp.isfinite(scores), scores, jnp.inf)
+    _, idx = jax.lax.top_k(-scores, cfg.n_restarts)
+    raws, vals = jax.vmap(lambda x0: _lbfgs(f, x0, cfg.n_steps, cfg.linesearch))(pool[idx])
+    vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
+    best = jnp.argmin(vals)
+    return constrain(raws[best], cfg), raws[best], vals[best]
+
+
+def posterior(p: GPParams, data: GPData) -> Posterior:
+    """Factorise K once for many predictions."""
+    chol = jnp.linalg.cholesky(_gram(p, data))
+    y = jnp.where(data.mask, data.y, 0.0)
+    return Posterior(p, data.x, data.mask, chol,
+                     jax.scipy.linalg.cho_solve((chol, True), y))
+
+
+def predict(post: Posterior, xq):
+    """Posterior of the latent f at (Q, D) inputs: mean (Q,), variance (Q,) [-].
+
+    The variance excludes the observation noise and is floored at 1e-12 s_f^2 (rounding
+    can make it slightly negative at training inputs).
+    """
+    p = post.params
+    ks = matern52(xq, post.x, p.lengthscale, p.signal_var)
+    ks = jnp.where(post.mask[None, :], ks, 0.0)
+    mean = ks @ post.alpha
+    v = jax.scipy.linalg.solve_triangular(post.chol, ks.T, lower=True)
+    var = p.signal_var - jnp.sum(v * v, axis=0)
+    return mean, jnp.maximum(var, 1e-12 * p.signal_var)

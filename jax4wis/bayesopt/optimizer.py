@@ -1,0 +1,327 @@
+"""Ask/tell GP-EI optimiser, ``minimize`` with a resumable JSON-lines trial log.
+
+Determinism: proposal ``t`` (0-based trial index) depends only on the seed, ``t`` and
+the trials told before it: its key is ``fold_in(key(seed), t)``, the initial design is
+point ``t`` of the seed's scrambled Halton sequence, the GP inputs are recomputed from
+the told parameter dicts, and the hyperparameter fit starts (among others) from the
+last proposal's fit, which each trial records (``gp_raw``, exact in JSON). A run resumed from its log therefore proposes exactly
+what the uninterrupted run would have.
+
+Log format (one JSON object per line, each written, flushed and fsynced before the
+next trial starts)::
+
+    {"kind": "header", "format": "jax4wis.bayesopt/1", "seed": 0, "space": [...],
+     "config": {...}}
+    {"kind": "trial", "index": 0, "params": {...}, "value": 1.23, "status": "ok",
+     "reason": null, "wall_s": 0.8, "phase": "initial", "log_ei": null,
+     "gp_raw": null}
+    {"kind": "trial", "index": 1, ..., "value": null, "status": "failed",
+     "reason": "RuntimeError('diverged')", ...}
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+import os
+import time
+import warnings
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax4wis.bayesopt import gp, qmc
+from jax4wis.bayesopt.propose import BOConfig, bucket, propose
+from jax4wis.bayesopt.space import Space
+
+LOG_FORMAT = "jax4wis.bayesopt/1"
+
+
+class Trial(NamedTuple):
+    """One evaluation (or failed attempt)."""
+
+    index: int            # 0-based trial number
+    params: dict          # name -> float / int
+    value: float | None   # objective; None when failed
+    status: str           # "ok" or "failed"
+    reason: str | None    # why it failed (None when ok)
+    wall_s: float | None  # [s] objective wall time, when known
+    phase: str            # "initial" (quasi-random), "gp" (GP-EI) or "told" (user's own)
+    log_ei: float | None  # ln EI of the proposal [standardised-y units] (gp phase)
+    gp_raw: list | None   # (D + 2,) fitted raw GP hyperparameters behind the proposal
+
+    def to_json(self) -> dict:
+        return {"kind": "trial", **self._asdict()}
+
+
+class Result(NamedTuple):
+    best_params: dict | None  # None if every trial failed
+    best_value: float | None
+    trials: tuple             # of Trial, in order
+
+
+def _as_float(v):
+    """float(v) for real scalars (Python, NumPy, 0-d arrays); None for anything else."""
+    if isinstance(v, (bool, str, bytes)) or np.ndim(v) != 0 or np.iscomplexobj(v):
+        return None
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return None
+
+
+def _check_seed(seed):
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+    return int(seed)
+
+
+class Optimizer:
+    """GP-EI minimiser with an ask/tell interface (the mutable shell around ``propose``).
+
+    Args:
+      space: the search space.
+      seed: non-negative int; fixes every proposal given the same told trials.
+      n_initial: quasi-random trials before GP-EI (overrides ``config.n_initial``).
+      config: ``BOConfig`` (``BOConfig(gp=GPConfig(deterministic=False))`` for noisy
+        objectives).
+
+    ``ask()`` returns the proposal for the next trial index (asking again before a
+    ``tell`` returns the same point); ``tell(params, value)`` records a result, or a
+    failure when ``value`` is None or not finite (kept in ``trials``, left out of the
+    GP).
+    """
+
+    def __init__(self, space: Space, seed: int = 0, n_initial: int | None = None,
+                 config: BOConfig = BOConfig()):
+        if not isinstance(space, Space):
+            raise ValueError(f"space must be a Space, got {type(space).__name__}")
+        if not isinstance(config, BOConfig):
+            raise ValueError("config must be a BOConfig")
+        if n_initial is not None:
+            config = dataclasses.replace(config, n_initial=n_initial)
+        self.space = space
+        self.seed = _check_seed(seed)
+        self.config = config
+        self._trials: list[Trial] = []
+        self._pending = None  # (index, params, phase, log_ei, gp_raw)
+        self._candidates = qmc.halton(config.n_candidates, space.ndim, self.seed, stream=0)
+
+    # ---- state ----
+    @property
+    def trials(self) -> tuple:
+        return tuple(self._trials)
+
+    @property
+    def best(self) -> Trial | None:
+        ok = [t for t in self._trials if t.status == "ok"]
+        return min(ok, key=lambda t: t.value) if ok else None
+
+    def header(self) -> dict:
+        """What identifies the run in a log (checked on resume)."""
+        return {"kind": "header", "format": LOG_FORMAT, "seed": self.seed,
+                "space": self.space.describe(),
+                "config": json.loads(json.dumps(dataclasses.asdict(self.config)))}
+
+    # ---- ask / tell ----
+    def ask(self) -> dict:
+        """Parameters to evaluate next (a fresh dict; integers as int)."""
+        t = len(self._trials)
+        if self._pending is not None and self._pending[0] == t:
+            return dict(self._pending[1])
+        ok = [tr for tr in self._trials if tr.status == "ok"]
+        if t < self.config.n_initial or len(ok) < 2:
+            u = self.space.snap(qmc.halton(1, self.space.ndim, self.seed, start=t,
+                                           stream=1)[0])
+            params, phase, lei, raw = self.space.from_unit(u), "initial", None, None
+        else:
+            u, lei, raw = self._propose_gp(t, ok)
+            params, phase = self.space.from_unit(u), "gp"
+        self._pending = (t, params, phase, lei, raw)
+        return dict(params)
+
+    def _propose_gp(self, t, ok):
+        x = np.stack([self.space.to_unit(tr.params) for tr in ok])
+        y = np.array([tr.value for tr in ok], np.float64)
+        sd = float(np.std(y))
+        y = (y - np.mean(y)) / (sd if sd > 0 else 1.0)
+        n_pad = bucket(len(ok))
+        xp = np.zeros((n_pad, self.space.ndim))
+        xp[: len(ok)] = x
+        yp = np.zeros(n_pad)
+        yp[: len(ok)] = y
+        mask = np.arange(n_pad) < len(ok)
+        warm = next((tr.gp_raw for tr in reversed(self._trials)
+                     if tr.gp_raw is not None and len(tr.gp_raw) == self.space.ndim + 2),
+                    None)
+        with jax.enable_x64(True):
+            key = jax.random.fold_in(jax.random.key(self.seed), t)
+            data = gp.GPData(jnp.asarray(xp), jnp.asarray(yp), jnp.asarray(mask))
+            warm = (gp.prior_centre(self.space.ndim, self.config.gp) if warm is None
+                    else jnp.asarray(warm, jnp.float64))
+            out = propose(key, data, jnp.asarray(self._candidates), warm, self.space,
+                          self.config)
+            u = np.asarray(out["u"], np.float64)
+            lei = float(out["log_ei"])
+            raw = [float(v) for v in np.asarray(out["raw"], np.float64)]
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(raw))):
+            raise FloatingPointError(f"GP-EI proposal is not finite (trial {t}): u={u}, "
+                                     f"gp_raw={raw}")
+        return u, lei, raw
+
+    def tell(self, params: dict, value: float | None, *, reason: str | None = None,
+             wall_s: float | None = None) -> Trial:
+        """Record the outcome of ``params``.
+
+        Args:
+          params: a dict on the space (usually from ``ask``).
+          value: the objective, or None for a failed trial.
+          reason: why the trial failed (only with ``value=None``; a non-finite value is
+            recorded as failed with the value as the reason).
+          wall_s: [s] evaluation time, stored in the log.
+        """
+        self.space.to_unit(params)  # validates names, types and bounds
+        if value is not None:
+            v = _as_float(value)
+            if v is None:
+                raise ValueError(f"value must be a real scalar or None, got {value!r}")
+            value = v
+            if reason is not None:
+                raise ValueError("reason is for failed trials (value=None) only")
+            if not math.isfinite(value):
+                reason, value = f"non-finite objective value {value!r}", None
+        elif reason is None:
+            reason = "failed (no reason given)"
+        t = len(self._trials)
+        phase, lei, raw = "told", None, None
+        if self._pending is not None and self._pending[0] == t and \
+                self._pending[1] == params:
+            phase, lei, raw = self._pending[2:]
+        trial = Trial(t, dict(params), value, "ok" if value is not None else "failed",
+                      None if value is not None else str(reason),
+                      None if wall_s is None else float(wall_s), phase, lei, raw)
+        self._trials.append(trial)
+        self._pending = None
+        return trial
+
+    def _replay(self, trial: Trial):
+        """Append a trial read from a log (phase and log_ei as recorded)."""
+        if trial.index != len(self._trials):
+            raise ValueError(f"log trial indices are not consecutive: got {trial.index}, "
+                             f"expected {len(self._trials)}")
+        self.space.to_unit(trial.params)
+        self._trials.append(trial)
+        self._pending = None
+
+
+# ---- log ----
+def _append(path, obj):
+    with open(path, "a") as f:
+        f.write(json.dumps(obj, allow_nan=False) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def load_log(path) -> tuple:
+    """(header dict, [Trial]) from a log. Every line must parse, except a torn last line
+    (no final newline: a crash mid-write), which is ignored."""
+    with open(path) as f:
+        text = f.read()
+    if text and not text.endswith("\n"):
+        warnings.warn(f"{path}: ignoring a torn last line", stacklevel=2)
+        text = text[: text.rfind("\n") + 1]
+    objs = []
+    for k, ln in enumerate(text.splitlines()):
+        try:
+            objs.append(json.loads(ln))
+        except json.JSONDecodeError:
+            raise ValueError(f"{path}: line {k + 1} is not JSON") from None
+    if not objs or objs[0].get("kind") != "header" or objs[0].get("format") != LOG_FORMAT:
+        raise ValueError(f"{path}: not a {LOG_FORMAT} log (no header line)")
+    trials = []
+    for o in objs[1:]:
+        if o.get("kind") != "trial":
+            raise ValueError(f"{path}: unexpected line {o!r}")
+        trials.append(Trial(**{k: v for k, v in o.items() if k != "kind"}))
+    return objs[0], trials
+
+
+def _resume(opt: Optimizer, path) -> None:
+    header, trials = load_log(path)
+    want = opt.header()
+    for k in ("seed", "space", "config"):
+        if header[k] != want[k]:
+            raise ValueError(f"{path}: the log was written with a different {k} "
+                             f"({header[k]!r} != {want[k]!r}); refusing to resume")
+    for tr in trials:
+        opt._replay(tr)
+    with open(path, "r+") as f:  # drop a torn tail so appends start on a fresh line
+        text = f.read()
+        if text and not text.endswith("\n"):
+            f.seek(0)
+            f.truncate(len(text[: text.rfind("\n") + 1].encode()))
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def minimize(objective: Callable[[dict], float], space: Space, budget: int, seed: int = 0,
+             log_path: str | os.PathLike | None = None, progress: bool = True,
+             n_initial: int | None = None, config: BOConfig = BOConfig()) -> Result:
+    """Minimise ``objective(params) -> float`` over ``space`` in ``budget`` trials.
+
+    An exception raised by the objective (``Exception``, not KeyboardInterrupt) or a
+    non-finite value marks the trial failed (reason recorded) and the search goes on.
+    With ``log_path``, every trial is appended to that JSON-lines file before the next
+    one starts; if the file exists the run resumes from it (same seed, space and config
+    required) and continues to ``budget`` trials in total.
+
+    Returns:
+      Result(best_params, best_value, trials).
+    """
+    if isinstance(budget, bool) or not isinstance(budget, numbers.Integral) or budget < 1:
+        raise ValueError(f"budget must be an int >= 1, got {budget!r}")
+    opt = Optimizer(space, seed, n_initial=n_initial, config=config)
+    if log_path is not None:
+        log_path = os.fspath(log_path)
+        if os.path.exists(log_path) and os.path.getsize(log_path) > 0:
+            _resume(opt, log_path)
+        else:
+            os.makedirs(os.path.dirname(os.path.abspath(log_path)), exist_ok=True)
+            _append(log_path, opt.header())
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=budget, initial=min(len(opt.trials), budget), disable=not progress,
+               desc="GP-EI", unit="trial")
+    try:
+        _set_postfix(bar, opt)
+        while len(opt.trials) < budget:
+            params = opt.ask()
+            t0 = time.perf_counter()
+            try:
+                value, reason = objective(dict(params)), None
+            except Exception as e:  # noqa: BLE001 (a failed trial is data, not a crash)
+                value, reason = None, f"{type(e).__name__}: {e}"
+            wall = time.perf_counter() - t0
+            if value is not None and _as_float(value) is None:
+                value, reason = None, f"objective returned {value!r}, not a real scalar"
+            trial = opt.tell(params, value, reason=reason, wall_s=wall)
+            if log_path is not None:
+                _append(log_path, trial.to_json())
+            bar.update(1)
+            _set_postfix(bar, opt)
+    finally:
+        bar.close()
+    best = opt.best
+    return Result(None if best is None else dict(best.params),
+                  None if best is None else best.value, opt.trials)
+
+
+def _set_postfix(bar, opt):
+    b = opt.best
+    n_fail = sum(t.status == "failed" for t in opt.trials)
+    bar.set_postfix_str(("best=n/a" if b is None else f"best={b.value:.6g} @#{b.index}")
+                        + (f" failed={n_fail}" if n_fail else ""))

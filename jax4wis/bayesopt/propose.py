@@ -72,8 +72,9 @@ class BOConfig:
 
 
 def bucket(n: int) -> int:
-    """Padded training-set size for n observations: 16, 32, 64, ... (one compile each)."""
-    return max(16, 1 << max(0, int(n - 1)).bit_length())
+    """Padded training-set size for n observations: 32, 64, 128, ... (one compile each;
+    below 32 points the padding costs less than another compilation)."""
+    return max(32, 1 << max(0, int(n - 1)).bit_length())
 
 
 # ---- integer columns inside jit ----

@@ -1,0 +1,260 @@
+"""GP-EI Bayesian optimiser: references (NumPy GP, SciPy EI), invariants, end to end."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from jax4wis import bayesopt as bo
+from jax4wis.bayesopt import acquisition, gp, qmc
+from jax4wis.bayesopt.propose import snap
+
+# float64 GP algebra against float64 NumPy: agreement to ~1e-12 is typical; the
+# margin covers the triangular-solve ordering.
+_GP_RTOL = 1e-9
+# SciPy's norm.cdf/pdf and our ndtr/log_ndtr agree to a few ulps; h(z) loses a few
+# more digits to cancellation near z = -1.
+_EI_RTOL = 1e-9
+BRANIN_MIN = 0.397887
+
+
+def branin(p):
+    x1, x2 = p["x1"], p["x2"]
+    b, c, t = 5.1 / (4 * math.pi ** 2), 5 / math.pi, 1 / (8 * math.pi)
+    return (x2 - b * x1 ** 2 + c * x1 - 6) ** 2 + 10 * (1 - t) * math.cos(x1) + 10
+
+
+BRANIN = bo.Space((bo.Real("x1", -5.0, 10.0), bo.Real("x2", 0.0, 15.0)))
+
+
+# ---------------------------------------------------------------- GP vs NumPy
+def _np_matern(a, b, ls, sf2):
+    r = np.sqrt(np.sum(((a[:, None] - b[None]) / ls) ** 2, -1))
+    return sf2 * (1 + math.sqrt(5) * r + 5 / 3 * r ** 2) * np.exp(-math.sqrt(5) * r)
+
+
+def _padded(x, y, n_pad):
+    n, d = x.shape
+    xp, yp = np.zeros((n_pad, d)), np.zeros(n_pad)
+    xp[:n], yp[:n] = x, y
+    return gp.GPData(jnp.asarray(xp), jnp.asarray(yp), jnp.asarray(np.arange(n_pad) < n))
+
+
+def test_gp_posterior_and_likelihood_match_numpy_closed_form():
+    rng = np.random.default_rng(0)
+    x, xq = rng.uniform(size=(12, 3)), rng.uniform(size=(7, 3))
+    y = rng.normal(size=12)
+    ls, sf2, sn2 = np.array([0.3, 0.7, 1.9]), 1.3, 1e-3
+    k = _np_matern(x, x, ls, sf2) + sn2 * np.eye(12)
+    ks = _np_matern(xq, x, ls, sf2)
+    mean_ref = ks @ np.linalg.solve(k, y)
+    var_ref = sf2 - np.einsum("ij,ji->i", ks, np.linalg.solve(k, ks.T))
+    lml_ref = (-0.5 * y @ np.linalg.solve(k, y) - 0.5 * np.linalg.slogdet(k)[1]
+               - 6 * math.log(2 * math.pi))
+    with jax.enable_x64(True):
+        p = gp.GPParams(jnp.asarray(ls), jnp.asarray(sf2), jnp.asarray(sn2))
+        data = _padded(x, y, 32)  # padding must not change anything
+        mean, var = gp.predict(gp.posterior(p, data), jnp.asarray(xq))
+        lml = gp.log_marginal_likelihood(p, data)
+        assert mean.dtype == jnp.float64
+    np.testing.assert_allclose(mean, mean_ref, rtol=_GP_RTOL, atol=1e-12)
+    np.testing.assert_allclose(var, var_ref, rtol=_GP_RTOL, atol=1e-12)
+    np.testing.assert_allclose(lml, lml_ref, rtol=_GP_RTOL)
+    assert jnp.ones(1).dtype == jnp.float32  # the global config is untouched
+
+
+def test_gp_fit_finite_with_duplicate_points_and_improves_objective():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(size=(10, 2))
+    x = np.concatenate([x, x[:4], x[:4] + 1e-12])  # exact and near duplicates
+    y = np.sin(6 * x[:, 0]) + x[:, 1]
+    y = (y - y.mean()) / y.std()
+    with jax.enable_x64(True):
+        data = _padded(x, y, 32)
+        cfg = gp.GPConfig()
+        p, raw, nlp = jax.jit(lambda k, d: gp.fit(k, d, cfg))(jax.random.key(0), data)
+        start = gp.neg_log_posterior(gp.prior_centre(2, cfg), data, cfg)
+        mean, var = gp.predict(gp.posterior(p, data), jnp.asarray(x))
+        nlp, start = float(nlp), float(start)
+    assert np.isfinite(nlp) and nlp <= start
+    assert np.all(np.isfinite(mean)) and np.all(var > 0)
+    assert np.all(np.asarray(p.lengthscale) >= cfg.lengthscale_floor)
+    np.testing.assert_allclose(mean, y, atol=1e-2)  # near-interpolation, noise 1e-6
+
+
+# ---------------------------------------------------------------- EI
+def test_ei_and_log_ei_match_scipy_and_log_ei_stays_finite():
+    rng = np.random.default_rng(2)
+    mean = rng.normal(size=400) * 3
+    var = np.exp(rng.uniform(-6, 2, 400))
+    best = 0.1
+    s = np.sqrt(var)
+    z = (best - mean) / s
+    ei_ref = s * (z * stats.norm.cdf(z) + stats.norm.pdf(z))
+    with jax.enable_x64(True):
+        e = np.asarray(acquisition.ei(jnp.asarray(mean), jnp.asarray(var), best))
+        le = np.asarray(acquisition.log_ei(jnp.asarray(mean), jnp.asarray(var), best))
+        # far below the incumbent: EI underflows, ln EI does not
+        z_far = jnp.array([-40.0, -100.0, -1e3, -1e5])
+        le_far = acquisition.log_ei(-z_far, jnp.ones(4), 0.0)
+        e_far = acquisition.ei(-z_far, jnp.ones(4), 0.0)
+        g_far = jax.vmap(jax.grad(acquisition.log_h))(z_far)
+    ok = ei_ref > 1e-300
+    np.testing.assert_allclose(e[ok], ei_ref[ok], rtol=_EI_RTOL, atol=1e-300)
+    np.testing.assert_allclose(le[ok], np.log(ei_ref[ok]), rtol=_EI_RTOL)
+    assert np.all(np.asarray(e_far) == 0.0)
+    assert np.all(np.isfinite(le_far)) and np.all(np.diff(np.asarray(le_far)) < 0)
+    # asymptotically ln h(z) = -z^2/2 - ln(z^2) - ln sqrt(2 pi) + O(z^-2): d/dz -> -z - 2/z
+    zf = np.asarray(z_far)
+    np.testing.assert_allclose(g_far, -zf - 2 / zf, rtol=1e-5)
+
+
+# ---------------------------------------------------------------- spaces
+@pytest.mark.parametrize("make", [
+    lambda: bo.Real("x", 1.0, 1.0),
+    lambda: bo.Real("x", 2.0, 1.0),
+    lambda: bo.Real("x", 0.0, 1.0, log=True),
+    lambda: bo.Real("x", float("nan"), 1.0),
+    lambda: bo.Real("x", 0.0, float("inf")),
+    lambda: bo.Real("not a name", 0.0, 1.0),
+    lambda: bo.Integer("n", 1.0, 5),
+    lambda: bo.Integer("n", 1, 2.5),
+    lambda: bo.Integer("n", 3, 3),
+    lambda: bo.Integer("n", 0, 8, log=True),
+    lambda: bo.Space(()),
+    lambda: bo.Space((bo.Real("x", 0.0, 1.0), bo.Integer("x", 1, 3))),
+    lambda: bo.Space((bo.Real("x", 0.0, 1.0), (0.0, 1.0))),
+    lambda: bo.Optimizer(BRANIN, seed=-1),
+    lambda: bo.BOConfig(n_initial=0),
+])
+def test_bad_definitions_refused(make):
+    with pytest.raises(ValueError):
+        make()
+
+
+def test_space_maps_and_told_params_checked():
+    space = bo.paper_lstm_space()
+    assert space.names == ("max_epochs", "validation_frequency", "gradient_threshold",
+                           "initial_learning_rate", "drop_period", "drop_factor",
+                           "mini_batch_size", "sequence_length")
+    u = qmc.halton(200, space.ndim, seed=3)
+    for ui in u:
+        p = space.from_unit(ui)
+        np.testing.assert_allclose(space.to_unit(space.from_unit(space.to_unit(p))),
+                                   space.to_unit(p), atol=1e-12)
+    ends = space.from_unit(np.ones(space.ndim))
+    assert ends["sequence_length"] == 10000 and ends["initial_learning_rate"] == 0.01
+    assert space.from_unit(np.zeros(space.ndim))["max_epochs"] == 500
+    opt = bo.Optimizer(space, seed=0)
+    p = opt.ask()
+    for bad in ({**p, "max_epochs": 600.5}, {**p, "drop_factor": 0.9},
+                {k: v for k, v in p.items() if k != "drop_period"}, {**p, "extra": 1}):
+        with pytest.raises(ValueError):
+            opt.tell(bad, 1.0)
+    with pytest.raises(ValueError):
+        opt.tell(p, 1.0, reason="finite values are not failures")
+    # asking again before telling gives the same point
+    assert opt.ask() == p
+
+
+def test_halton_prefix_and_range():
+    a, b = qmc.halton(64, 5, seed=7), qmc.halton(16, 5, seed=7)
+    np.testing.assert_array_equal(a[:16], b)
+    np.testing.assert_array_equal(qmc.halton(8, 5, seed=7, start=16), a[16:24])
+    assert a.min() >= 0 and a.max() < 1
+    # low discrepancy: each of 8 bins in every column gets exactly 8 of 64 points in
+    # base 2 (column 0); other columns within +-2
+    counts = np.stack([np.histogram(a[:, j], bins=8, range=(0, 1))[0] for j in range(5)])
+    assert np.all(counts[0] == 8) and np.all(np.abs(counts - 8) <= 3)
+
+
+# ---------------------------------------------------------------- proposals
+MIXED = bo.Space((bo.Real("lr", 1e-3, 1e-2, log=True), bo.Integer("k", 3, 10),
+                  bo.Integer("seq", 5000, 10000), bo.Real("f", 0.2, 0.4)))
+
+
+def _mixed_objective(p):
+    return ((math.log10(p["lr"]) + 2.3) ** 2 + 0.05 * (p["k"] - 7) ** 2
+            + ((p["seq"] - 7321) / 2000) ** 2 + (p["f"] - 0.3) ** 2)
+
+
+def test_integers_only_proposed_as_integers_and_log_dims_in_bounds():
+    opt = bo.Optimizer(MIXED, seed=0, n_initial=5)
+    for _ in range(12):
+        p = opt.ask()
+        assert type(p["k"]) is int and 3 <= p["k"] <= 10
+        assert type(p["seq"]) is int and 5000 <= p["seq"] <= 10000
+        assert 1e-3 <= p["lr"] <= 1e-2 and 0.2 <= p["f"] <= 0.4
+        opt.tell(p, _mixed_objective(p))
+    assert [t.phase for t in opt.trials].count("gp") == 7
+    assert opt.best.value < 0.5  # learning something (initial design alone: ~1)
+    # inside jit, integer columns sit at cell centres
+    with jax.enable_x64(True):
+        u = snap(jnp.asarray(qmc.halton(50, 4, seed=1)), MIXED)
+    np.testing.assert_allclose(np.asarray(u), MIXED.snap(qmc.halton(50, 4, seed=1)),
+                               atol=1e-12)
+
+
+@pytest.mark.slow
+def test_branin_median_best_within_005_after_40_evaluations():
+    best = [bo.minimize(branin, BRANIN, budget=40, seed=s, progress=False).best_value
+            for s in range(5)]
+    assert np.median(best) - BRANIN_MIN < 0.05, best
+
+
+def test_resume_from_log_proposes_what_an_uninterrupted_run_does(tmp_path):
+    full = bo.minimize(branin, BRANIN, budget=14, seed=3, progress=False)
+    log = tmp_path / "run.jsonl"
+
+    class Stop(BaseException):  # not an Exception: minimize lets it through
+        pass
+
+    calls = []
+
+    def stops_after_12(p):
+        if len(calls) == 12:
+            raise Stop
+        calls.append(p)
+        return branin(p)
+
+    with pytest.raises(Stop):
+        bo.minimize(stops_after_12, BRANIN, budget=14, seed=3, log_path=log,
+                    progress=False)
+    assert len(log.read_text().splitlines()) == 1 + 12  # header + every finished trial
+    with open(log, "a") as f:
+        f.write('{"kind": "trial", "ind')  # a torn line from a crash mid-write
+    with pytest.warns(UserWarning, match="torn"):
+        resumed = bo.minimize(branin, BRANIN, budget=14, seed=3, log_path=log,
+                              progress=False)
+    assert [t.params for t in resumed.trials] == [t.params for t in full.trials]
+    assert [t.phase for t in full.trials][10:] == ["gp"] * 4
+    assert len(log.read_text().splitlines()) == 1 + 14
+    with pytest.raises(ValueError, match="different seed"):
+        bo.minimize(branin, BRANIN, budget=15, seed=4, log_path=log, progress=False)
+
+
+def test_failed_trials_recorded_and_search_goes_on(tmp_path):
+    def flaky(p):
+        if p["x1"] > 6.0:
+            raise RuntimeError("diverged")
+        if p["x2"] > 13.0:
+            return float("nan")
+        return branin(p)
+
+    log = tmp_path / "flaky.jsonl"
+    res = bo.minimize(flaky, BRANIN, budget=16, seed=0, log_path=log, progress=False)
+    failed = [t for t in res.trials if t.status == "failed"]
+    assert failed and len(res.trials) == 16
+    assert all(t.value is None and t.reason for t in failed)
+    assert any("RuntimeError: diverged" in t.reason for t in failed)
+    assert res.best_value == min(t.value for t in res.trials if t.status == "ok")
+    lines = [json.loads(s) for s in log.read_text().splitlines()]
+    assert sum(o.get("status") == "failed" for o in lines) == len(failed)
+    assert any(t.phase == "gp" for t in res.trials)
+    png = bo.plot_trials(res.trials, str(tmp_path / "fig7.png"))
+    with open(png, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"

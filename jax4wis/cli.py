@@ -145,9 +145,15 @@ def _build_parser():
     g.add_argument("--scenarios", type=_count, required=True, help="number of scenarios")
     g.add_argument("--seconds", type=_positive("duration"), required=True,
                    help="duration of each scenario [s]")
-    g.add_argument("--rate-hz", type=_positive("rate"), default=1000.0,
+    g.add_argument("--rate-hz", type=_positive("rate"), default=None,
                    help="sample rate of the data [Hz]; must divide the plant's 1000 Hz "
-                   "(default 1000)")
+                   "(default 1000; closed-loop data: the control rate, 100)")
+    g.add_argument("--source", choices=("open-loop", "closed-loop"), default="open-loop",
+                   help="open-loop: random manoeuvres (default); closed-loop: the MPC + DYC "
+                   "loop with oracle forces over random paper-like scenes (patch mu "
+                   "0.1-0.85, 60-100 km/h, obstacle 40-100 m, MPC weights between tuned and "
+                   "paper; controllers fws, 4wis, 4wisd-dyc in turn), the data an estimator "
+                   "meets inside the loop")
     g.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     g.add_argument("--chunk", type=_count, default=128,
                    help="scenarios per compiled call and per shard (default 128); bounds memory")
@@ -161,8 +167,19 @@ def _build_parser():
                        "figures. With --scenarios N, a batch of random scenarios in one "
                        "compiled, vmapped program.")
     c.add_argument("--controller", choices=("fws", "4wis", "4wisd-dyc"), default="4wisd-dyc")
-    c.add_argument("--estimator", choices=("oracle", "none"), default="oracle",
-                   help="tire-force source (ekf and lstm: estimators issue)")
+    c.add_argument("--estimator", choices=("oracle", "none", "ekf", "lstm"), default="oracle",
+                   help="tire-force source: oracle (the plant's true forces), none (linear-tire "
+                   "guess), ekf (15-state EKF on 9 measurements), lstm (network on the IMU "
+                   "signals; --lstm)")
+    c.add_argument("--lstm", default=None, metavar="DIR",
+                   help="trained LSTM folder (from `jax4wis train`, its best/ folder or the "
+                   "run folder); default: the weights shipped in the package")
+    c.add_argument("--noise-case", type=int, choices=(0, 1, 2), default=0,
+                   help="sensor noise on the estimators' inputs: 0 none, 1 or 2 as Tables V "
+                   "(EKF) and VI (LSTM); seeded per scenario from --seed")
+    c.add_argument("--ekf-covariance", choices=("paper", "matched"), default="paper",
+                   help="EKF noise covariances: paper (as printed) or matched (R = Table V "
+                   "case-1 variances, (100 N)^2 per step on the forces)")
     c.add_argument("--weights", choices=("paper", "tuned"), default="paper",
                    help="MPC weights: paper (Q=1, R=1000) or tuned (Q=50, R=1)")
     c.add_argument("--mu-mode", choices=("nominal", "estimated", "oracle"), default="nominal",
@@ -179,7 +196,112 @@ def _build_parser():
                    "length 20-60 m, speed 60-100 km/h, obstacle 50-80 m)")
     c.add_argument("--seed", type=int, default=0, help="seed of the random scenarios")
     _output_args(c)
+
+    e = sub.add_parser("evaluate", help="tire-force RMSE of the EKF and the LSTM (Table III)",
+                       description="Per-wheel tire-force RMSE (eq. 57, newtons) of the EKF and "
+                       "the LSTM on held-out scenarios of a data set from `jax4wis generate` "
+                       "(use another --seed than the training data's), each record filtered or "
+                       "predicted from its first sample. Prints a Table III-like table beside "
+                       "the paper's numbers; --out also writes evaluation.json.")
+    e.add_argument("--data", required=True, metavar="DIR", help="held-out data set folder")
+    e.add_argument("--lstm", default=None, metavar="DIR",
+                   help="trained LSTM folder or run folder (default: the shipped weights)")
+    e.add_argument("--estimators", default="ekf,lstm",
+                   help="comma-separated, from ekf,lstm (default both)")
+    e.add_argument("--noise-case", type=int, choices=(0, 1, 2), default=0,
+                   help="sensor noise: 0 none, 1 or 2 (Table V for the EKF, VI for the LSTM)")
+    e.add_argument("--ekf-covariance", choices=("paper", "matched"), default="paper",
+                   help="EKF noise covariances (see simulate --help)")
+    e.add_argument("--max-scenarios", type=_count, default=None,
+                   help="use only the first N scenarios of the data set")
+    e.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    e.add_argument("--out", default=None, help="folder for evaluation.json (optional)")
+    e.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     return p
+
+
+#: the paper's Table III (RMSE [N], 4WISD-DYC, FL FR RL RR)
+PAPER_TABLE_III = {
+    "ekf": {"rmse_fx_N": [198.7, 205.7, 182.5, 184.1], "rmse_fy_N": [997.8, 717.7, 728.8, 519.3]},
+    "lstm": {"rmse_fx_N": [128.3, 210.8, 158.9, 196.9], "rmse_fy_N": [295.1, 287.5, 250.5, 137.7]},
+}
+
+
+def rmse_table(results: dict, paper: dict | None = PAPER_TABLE_III) -> str:
+    """A Table III-like text table: one row per estimator (ours, then the paper's)."""
+    from jax4wis.params import WHEELS
+
+    head = "".join(f"{'Fx ' + w:>9}" for w in WHEELS) + "".join(f"{'Fy ' + w:>9}" for w in WHEELS)
+    lines = [f"{'RMSE [N]':<14}{head}"]
+    for name, r in results.items():
+        vals = [r["rmse_fx_N"][w] for w in WHEELS] + [r["rmse_fy_N"][w] for w in WHEELS]
+        lines.append(f"{name.upper() + ' (ours)':<14}" + "".join(f"{v:9.1f}" for v in vals))
+    for name in results:
+        if paper and name in paper:
+            vals = paper[name]["rmse_fx_N"] + paper[name]["rmse_fy_N"]
+            lines.append(f"{name.upper() + ' (paper)':<14}" + "".join(f"{v:9.1f}" for v in vals))
+    return "\n".join(lines)
+
+
+def _cmd_evaluate(a):
+    from jax4wis import ekf, training
+    from jax4wis.params import VehicleParams
+
+    names = [n.strip() for n in a.estimators.split(",") if n.strip()]
+    bad = [n for n in names if n not in ("ekf", "lstm")]
+    if bad or not names:
+        raise UsageError(f"--estimators: from ekf,lstm, got {a.estimators!r}")
+    if not os.path.isfile(os.path.join(a.data, "metadata.json")):
+        raise UsageError(f"--data {a.data}: no metadata.json (not a `jax4wis generate` folder)")
+    with open(os.path.join(a.data, "metadata.json")) as fh:
+        meta = json.load(fh)
+    n_all = int(meta["scenarios_written"])
+    scen = list(range(min(n_all, a.max_scenarios or n_all)))
+    results, config = {}, {"data": os.path.abspath(a.data), "scenarios": len(scen),
+                           "rate_hz": meta["rate_hz"], "noise_case": a.noise_case,
+                           "seed": a.seed}
+    t0 = time.perf_counter()
+    if "ekf" in names:
+        cfg = ekf.EKFConfig() if a.ekf_covariance == "paper" else ekf.EKFConfig.matched()
+        results["ekf"] = ekf.evaluate(VehicleParams(), cfg, a.data, scen, a.noise_case, a.seed)
+        config["ekf_covariance"] = a.ekf_covariance
+    if "lstm" in names:
+        est, path = _load_lstm(a.lstm)
+        try:
+            results["lstm"] = training.evaluate(est, a.data, scen, noise_case=a.noise_case,
+                                                seed=a.seed)
+        except ValueError as err:
+            raise UsageError(f"--lstm {path}: {err}") from None
+        config["lstm"] = path
+    print(f"per-wheel tire-force RMSE on {len(scen)} held-out scenarios of {a.data}, "
+          f"noise case {a.noise_case} ({time.perf_counter() - t0:.1f} s); the paper's rows are "
+          "its Table III (CarSim, one closed-loop run)")
+    print(rmse_table(results))
+    if a.out:
+        with _atomic_dir(a.out, a.overwrite) as tmp:
+            with open(os.path.join(tmp, "evaluation.json"), "w") as fh:
+                json.dump({"config": config, "results": results,
+                           "paper_table_iii": PAPER_TABLE_III}, fh, indent=1)
+    return 0
+
+
+#: the LSTM weights shipped in the package (trained by `jax4wis train`; see its README)
+DEFAULT_LSTM = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights", "lstm")
+
+
+def _load_lstm(path):
+    """(Estimator, folder) from a trained-LSTM folder, a run folder (its best/), or the
+    shipped default; a missing or corrupt checkpoint is a one-line usage error."""
+    from jax4wis import lstm
+
+    path = os.path.abspath(path or DEFAULT_LSTM)
+    if os.path.isdir(os.path.join(path, "best")):
+        path = os.path.join(path, "best")
+    try:
+        est, _ = lstm.load(path)
+    except (OSError, ValueError) as e:
+        raise UsageError(f"--lstm {path}: {e}") from None
+    return est, path
 
 
 def _cmd_simulate(a):
@@ -189,15 +311,24 @@ def _cmd_simulate(a):
     import jax.numpy as jnp
     import numpy as np
 
-    from jax4wis import apf, closed_loop, dyc, metrics, mpc, plots
+    from jax4wis import apf, closed_loop, dyc, ekf, metrics, mpc, plots
     from jax4wis.params import RoadParams, VehicleParams
 
     if a.patch[1] <= a.patch[0]:
         raise UsageError(f"--patch: end {a.patch[1]} must be beyond start {a.patch[0]}")
     params = VehicleParams()
     weights = mpc.MPCWeights() if a.weights == "paper" else mpc.TUNED
+    ekf_cfg = ekf.EKFConfig() if a.ekf_covariance == "paper" else ekf.EKFConfig.matched()
     cfg = closed_loop.LoopConfig(controller=a.controller, estimator=a.estimator,
-                                 dyc=dyc.DYCConfig(mu_mode=a.mu_mode))
+                                 dyc=dyc.DYCConfig(mu_mode=a.mu_mode), noise_case=a.noise_case,
+                                 ekf=ekf_cfg)
+    lstm_est, lstm_path = None, None
+    if a.estimator == "lstm":
+        lstm_est, lstm_path = _load_lstm(a.lstm)
+        try:
+            closed_loop._check_lstm(cfg, lstm_est)
+        except ValueError as e:
+            raise UsageError(f"--lstm {lstm_path}: {e}") from None
     n = int(round(a.seconds / cfg.plant.control_dt))
     if n < 2:
         raise UsageError(f"--seconds {a.seconds} is shorter than two control steps")
@@ -216,10 +347,12 @@ def _cmd_simulate(a):
                           "obstacle_x_m": float(rng.uniform(50, 80))})
     scen = jax.tree.map(lambda *v: jnp.stack(v), *[closed_loop.Scenario(
         road=RoadParams.patch(0.85, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
-        scene=apf.Scene(obstacle_x=f(sp["obstacle_x_m"])), speed=f(units.kmh(sp["speed_kmh"])))
-        for sp in specs])
+        scene=apf.Scene(obstacle_x=f(sp["obstacle_x_m"])), speed=f(units.kmh(sp["speed_kmh"])),
+        noise_seed=jnp.asarray((a.seed * 100003 + i) % 2**31, jnp.int32))
+        for i, sp in enumerate(specs)])
     with _atomic_dir(a.out, a.overwrite) as tmp:
-        run = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(params, weights, sc, n, cfg)[1]))
+        run = jax.jit(jax.vmap(
+            lambda sc: closed_loop.simulate(params, weights, sc, n, cfg, lstm_est)[1]))
         t0 = time.perf_counter()
         logs = jax.block_until_ready(run(scen))
         wall = time.perf_counter() - t0
@@ -228,40 +361,54 @@ def _cmd_simulate(a):
             g = jax.tree.map(lambda v: np.asarray(v)[i], logs)
             sc_i = jax.tree.map(lambda v: v[i], scen)
             if not all(np.all(np.isfinite(np.asarray(v))) for v in g):
-                raise RuntimeError(f"scenario {i} went non-finite")
+                bad = [k for k, v in g._asdict().items() if not np.all(np.isfinite(v))]
+                print(f"simulate: scenario {i} went non-finite ({', '.join(bad)}); "
+                      "recorded without metrics", file=sys.stderr)
+                rows.append({"scenario": sp, "metrics": None, "nonfinite_fields": bad})
+                continue
             m = metrics.compute(g, sc_i.scene, float(sc_i.speed), params, cfg.plant.control_dt,
                                 a.seconds)
             rows.append({"scenario": sp, "metrics": m})
         config = {"controller": a.controller, "estimator": a.estimator, "weights": a.weights,
                   "mpc_weights": {k: float(v) for k, v in vars(weights).items()},
                   "mu_mode": a.mu_mode, "seconds": a.seconds, "seed": a.seed,
+                  "noise_case": a.noise_case, "ekf_covariance": a.ekf_covariance,
+                  "lstm": lstm_path,
                   "loop": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
         result = {"config": config, "runs": rows, "wall_s_including_compile": round(wall, 2)}
+        ok_rows = [r for r in rows if r["metrics"] is not None]
         if len(rows) > 1:
-            ms = [r["metrics"] for r in rows]
+            ms = [r["metrics"] for r in ok_rows]
             result["summary"] = {
                 "scenarios": len(rows),
-                "collision_rate": float(np.mean([m["collision"] for m in ms])),
-                "left_road_rate": float(np.mean([m["left_road"] for m in ms])),
-                "median_max_departure_m": float(np.median([m["max_departure_m"] for m in ms])),
+                "nonfinite_runs": len(rows) - len(ok_rows),
+                "collision_rate": float(np.mean([m["collision"] for m in ms])) if ms else None,
+                "left_road_rate": float(np.mean([m["left_road"] for m in ms])) if ms else None,
+                "median_max_departure_m": (float(np.median([m["max_departure_m"] for m in ms]))
+                                           if ms else None),
                 "qp_not_converged_steps_total": int(sum(m["qp_not_converged_steps"] for m in ms)),
             }
-            plots.sweep(rows, tmp)
-        else:
+            if ok_rows:
+                plots.sweep(ok_rows, tmp)
+        elif ok_rows:
             g = {k: np.asarray(v)[0] for k, v in logs._asdict().items()}
             g["t_s"] = np.arange(1, n + 1) * cfg.plant.control_dt
             sc0 = jax.tree.map(lambda v: v[0], scen)
             x_ref, y_ref = metrics.reference_path(sc0.scene, float(sc0.speed), a.seconds)
+            noise = f", noise case {a.noise_case}" if a.noise_case else ""
             plots.closed_loop(g, sc0.scene, sc0.road, x_ref, y_ref, tmp, title=(
-                f"{a.controller}, {a.estimator} forces, {a.weights} weights, "
+                f"{a.controller}, {a.estimator} forces{noise}, {a.weights} weights, "
                 f"mu 0.85 -> {specs[0]['mu_low']:g} -> 0.85"))
+            plots.forces(g, tmp, a.estimator + noise)
         with open(os.path.join(tmp, "results.json"), "w") as fh:
             json.dump(result, fh, indent=1)
     m = rows[0]["metrics"]
+    first = ("first: non-finite" if m is None else
+             f"first: max departure {m['max_departure_m']:.2f} m, "
+             f"clearance {m['min_obstacle_clearance_m']:.2f} m, left road {m['left_road']}, "
+             f"QP not converged {m['qp_not_converged_steps']}")
     print(f"simulate {a.controller}/{a.estimator}: {len(rows)} scenario(s), {n} steps, "
-          f"{wall:.1f} s (compile included); first: max departure {m['max_departure_m']:.2f} m, "
-          f"clearance {m['min_obstacle_clearance_m']:.2f} m, left road {m['left_road']}, "
-          f"QP not converged {m['qp_not_converged_steps']} -> {a.out}")
+          f"{wall:.1f} s (compile included); {first} -> {a.out}")
     return 0
 
 
@@ -324,8 +471,14 @@ def _cmd_open_loop(a):
 
 
 def _cmd_generate(a):
-    from jax4wis import datagen
+    from jax4wis import datagen, loopdata
 
+    if a.source == "closed-loop":
+        if a.rate_hz is not None and a.rate_hz != loopdata.RATE_HZ:
+            raise UsageError(f"--rate-hz: closed-loop data comes at the control rate, "
+                             f"{loopdata.RATE_HZ:g} Hz, got {a.rate_hz:g}")
+        a.rate_hz = loopdata.RATE_HZ
+    a.rate_hz = 1000.0 if a.rate_hz is None else a.rate_hz
     try:
         datagen.config_for_rate(a.rate_hz)
     except ValueError as e:
@@ -334,8 +487,12 @@ def _cmd_generate(a):
         raise UsageError(f"--seconds {a.seconds} at {a.rate_hz} Hz gives no sample")
     t0 = time.perf_counter()
     with _atomic_dir(a.out, a.overwrite) as tmp:
-        meta = datagen.generate(tmp, a.scenarios, a.seconds, a.rate_hz, a.seed, chunk=a.chunk,
-                                progress=not a.no_progress)
+        if a.source == "closed-loop":
+            meta = loopdata.generate(tmp, a.scenarios, a.seconds, a.seed,
+                                     chunk=min(a.chunk, 64), progress=not a.no_progress)
+        else:
+            meta = datagen.generate(tmp, a.scenarios, a.seconds, a.rate_hz, a.seed,
+                                    chunk=a.chunk, progress=not a.no_progress)
     wall = time.perf_counter() - t0
     msg = (f"generate: {meta['scenarios_written']} scenarios x {a.seconds:g} s at "
            f"{a.rate_hz:g} Hz in {len(meta['shards'])} shards, {wall:.1f} s -> {a.out}")
@@ -351,7 +508,7 @@ def main(argv=None):
     try:
         a = parser.parse_args(argv)
         return {"open-loop": _cmd_open_loop, "generate": _cmd_generate,
-                "simulate": _cmd_simulate}[a.command](a)
+                "simulate": _cmd_simulate, "evaluate": _cmd_evaluate}[a.command](a)
     except UsageError as e:
         msg = str(e)
         if not msg.startswith("jax4wis"):

@@ -140,6 +140,29 @@ def closed_loop(g, scene, road, x_ref, y_ref, out_dir, title=""):
     plt.close(fig)
 
 
+def forces(g, out_dir, estimator="", name="forces.png"):
+    """True against estimated tire forces per wheel (the paper's Figs. 8-9): Fx top row,
+    Fy bottom row, FL FR RL RR left to right, with the RMSE of each panel."""
+    plt = _plt()
+    t = g["t_s"]
+    fig, ax = plt.subplots(2, 4, figsize=(14, 6), sharex=True)
+    for row, (kind, true, hat) in enumerate((("Fx", g["fx"], g["fx_hat"]),
+                                             ("Fy", g["fy"], g["fy_hat"]))):
+        for i, w in enumerate(WHEELS):
+            a = ax[row, i]
+            rmse = float(np.sqrt(np.mean((hat[:, i] - true[:, i]) ** 2)))
+            a.plot(t, true[:, i], color="k", lw=1.2, label="true (plant)")
+            a.plot(t, hat[:, i], color="tab:red", lw=0.9, label=f"estimated ({estimator})")
+            a.set(title=f"{kind} {w}  RMSE {rmse:.0f} N", ylabel="[N]" if i == 0 else None)
+            a.grid(alpha=0.3)
+            if row == 1:
+                a.set(xlabel="t [s]")
+    ax[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, name), dpi=110)
+    plt.close(fig)
+
+
 def sweep(rows, out_dir):
     """Departure and outcome against the low-mu value of a scenario batch."""
     plt = _plt()

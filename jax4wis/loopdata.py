@@ -1,0 +1,141 @@
+"""Training data from the closed loop itself, in the ``datagen`` format.
+
+The open-loop data of ``datagen.generate`` (random manoeuvres, 40-120 km/h) is not what an
+estimator meets inside the loop: the MPC and the DYC steer and drive the car in their own
+way (four-wheel steering, differential torques). The paper trained on data "driving on a
+1.8 km road at 80 km/h" with 0.85 and 0.2 friction sections, i.e. near its test
+condition. This module runs the closed loop with oracle forces over random paper-like
+scenes and records the same groups as ``datagen`` (sensors, inputs, forces, truth) at the
+control rate, so ``training.train`` and ``lstm`` take it unchanged.
+
+Each scenario draws: low-patch friction 0.1-0.85 (full width), patch start 20-120 m and
+length 20-80 m, speed 60-100 km/h, obstacle centre 40-100 m, and MPC weights Q in 1-50
+and R in 1-1000 (log-uniform, between the tuned and the paper's), so the data includes
+both smooth and aggressive steering, and runs that lose the car. Controllers cycle over
+``controllers`` chunk by chunk. Row k is the reading at the start of control step k+1,
+i.e. after step k, with the command of step k in ``inputs`` (``datagen``'s convention).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax4wis import apf, closed_loop, datagen, dyc, mpc, sensors, units, vehicle
+from jax4wis.params import RoadParams, VehicleParams
+
+RATE_HZ = 100.0  # the loop's control rate
+
+
+def sample(key):
+    """(Scenario, MPCWeights) of one random scene (vmap over keys)."""
+    ks = jax.random.split(key, 7)
+    u = lambda k, lo, hi: jax.random.uniform(k, (), minval=lo, maxval=hi)  # noqa: E731
+    x0 = u(ks[1], 20.0, 120.0)
+    scen = closed_loop.Scenario(
+        road=RoadParams.patch(0.85, u(ks[0], 0.1, 0.85), x0, x0 + u(ks[2], 20.0, 80.0)),
+        scene=apf.Scene(obstacle_x=u(ks[3], 40.0, 100.0)),
+        speed=u(ks[4], units.kmh(60.0), units.kmh(100.0)))
+    q = jnp.exp(u(ks[5], 0.0, jnp.log(50.0)))
+    w = mpc.MPCWeights(q_phi=q, q_y=q, r=jnp.exp(u(ks[6], 0.0, jnp.log(1000.0))))
+    return scen, w
+
+
+_FNS = {}
+
+
+def _batch_fn(controller, n_steps):
+    key = (controller, n_steps)
+    if key in _FNS:
+        return _FNS[key]
+    params = VehicleParams()
+    cfg = closed_loop.LoopConfig(controller=controller, estimator="oracle",
+                                 dyc=dyc.DYCConfig(mu_mode="oracle"))
+    zero4 = jnp.zeros(4)
+
+    def one(k):
+        scen, w = sample(k)
+
+        def body(c, _):
+            c, log = closed_loop.step(params, w, scen, c, cfg)
+            s1 = c.plant
+            out1 = vehicle.outputs(params, scen.road, s1, vehicle.Command(zero4, zero4))
+            row = {"sensors": sensors.to_array(sensors.measure(s1, out1)),
+                   "inputs": jnp.concatenate([log.steer_cmd, log.torque_cmd]),
+                   "forces": jnp.concatenate([out1.fx, out1.fy]),
+                   "truth": jnp.concatenate([out1.fz, out1.mu, s1.delta, s1.torque])}
+            return c, row
+        _, rows = jax.lax.scan(body, closed_loop.init(params, scen, cfg), None,
+                               length=n_steps)
+        return scen, w, rows
+    _FNS[key] = jax.jit(jax.vmap(one))
+    return _FNS[key]
+
+
+def _table(scen, w, controllers):
+    to = lambda a: np.asarray(a).round(6).tolist()  # noqa: E731
+    return {"controller": controllers, "speed_mps": to(scen.speed),
+            "patch_mu": to(scen.road.patch_mu[:, 0]), "patch_x0_m": to(scen.road.patch_x0[:, 0]),
+            "patch_x1_m": to(scen.road.patch_x1[:, 0]), "obstacle_x_m": to(scen.scene.obstacle_x),
+            "q": to(w.q_y), "r": to(w.r)}
+
+
+def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTROLLERS,
+             chunk=64, progress=True):
+    """Write a closed-loop data set into ``out_dir`` (existing, empty); see the module
+    docstring. Non-finite scenarios are dropped and listed. Returns the metadata dict."""
+    from tqdm import tqdm
+
+    if not os.path.isdir(out_dir) or os.listdir(out_dir):
+        raise ValueError(f"out_dir: must be an existing empty folder, got {out_dir!r}")
+    if n_scenarios < 1:
+        raise ValueError(f"scenarios: must be >= 1, got {n_scenarios}")
+    bad = [c for c in controllers if c not in closed_loop.CONTROLLERS]
+    if bad or not controllers:
+        raise ValueError(f"controllers: from {closed_loop.CONTROLLERS}, got {controllers}")
+    n_steps = int(round(seconds * RATE_HZ))
+    if n_steps < 1:
+        raise ValueError(f"seconds: {seconds} s gives no sample at {RATE_HZ:g} Hz")
+    chunk = max(1, min(chunk, n_scenarios))
+    root = jax.random.key(seed)
+    shards, dropped, table, n_written = [], [], None, 0
+    bar = tqdm(total=n_scenarios, desc="generate (closed loop)", unit="scen",
+               disable=not progress)
+    for ci, c0 in enumerate(range(0, n_scenarios, chunk)):
+        controller = controllers[ci % len(controllers)]
+        idx = np.arange(c0, c0 + chunk)
+        keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(idx % n_scenarios))
+        scen, w, logs = _batch_fn(controller, n_steps)(keys)
+        logs = {k: np.asarray(v, np.float32) for k, v in logs.items()}
+        real = idx < n_scenarios
+        ok = datagen.finite_rows(logs) & real
+        for i in idx[real & ~ok]:
+            dropped.append({"index": int(i), "seed": int(seed), "controller": controller})
+        pick = lambda t: jax.tree.map(lambda a: np.asarray(a)[ok], t)  # noqa: E731
+        t = _table(pick(scen), pick(w), [controller] * int(ok.sum()))
+        t["index"] = idx[ok].tolist()
+        table = t if table is None else {k: table[k] + t[k] for k in table}
+        name = f"shard_{len(shards):05d}"
+        for g, a in logs.items():
+            np.save(os.path.join(out_dir, f"{name}.{g}.npy"), np.ascontiguousarray(a[ok]))
+        shards.append({"name": name, "scenarios": int(ok.sum())})
+        n_written += int(ok.sum())
+        bar.update(int(real.sum()))
+    bar.close()
+    meta = {
+        "schema_version": datagen.SCHEMA_VERSION, "source": "closed-loop",
+        "controllers": list(controllers), "estimator": "oracle",
+        "seed": int(seed), "seconds": float(seconds), "rate_hz": RATE_HZ,
+        "plant_dt_s": closed_loop.LoopConfig().plant.dt, "samples_per_scenario": n_steps,
+        "scenarios_requested": int(n_scenarios), "scenarios_written": n_written,
+        "scenarios_dropped_nonfinite": len(dropped), "dropped": dropped,
+        "channels": {g: list(c) for g, c in datagen.GROUPS.items()},
+        "shards": shards, "params": datagen._params_json(VehicleParams()), "scenarios": table,
+    }
+    with open(os.path.join(out_dir, "metadata.json"), "w") as f:
+        json.dump(meta, f, indent=1, sort_keys=True)
+    return meta

@@ -354,10 +354,14 @@ def _zeros_carry(config, batch_shape, dtype):
     return tuple((z, z) for _ in range(config.layers))
 
 
+def _dtype(est):
+    return est.params["params"]["cells_0"]["wh"].dtype
+
+
 def init_carry(est: Estimator, batch_shape=()):
-    """Zero LSTM state: a tuple of ``layers`` pairs (h, c), each (*batch_shape, H)."""
-    dtype = est.params["params"]["cells_0"]["wh"].dtype
-    return _zeros_carry(est.config, batch_shape, dtype)
+    """Zero LSTM state: a tuple of ``layers`` pairs (h, c), each (*batch_shape, H), in the
+    weights' dtype."""
+    return _zeros_carry(est.config, batch_shape, _dtype(est))
 
 
 def _check_last(x, n, what):
@@ -376,7 +380,8 @@ def step(est: Estimator, carry, x_raw):
     """
     _check_last(x_raw, est.config.n_in, "x_raw")
     nm = est.norm
-    xn = (x_raw - nm.x_mean) / nm.x_std
+    # compute in the weights' dtype, so the carry's dtype is stable under jax_enable_x64
+    xn = ((x_raw - nm.x_mean) / nm.x_std).astype(_dtype(est))
     carry, yn = network(est.config).apply(est.params, carry, xn, method=LSTMNet.step)
     return carry, yn * nm.y_std + nm.y_mean
 
@@ -403,7 +408,7 @@ def predict(est: Estimator, xs_raw, carry=None, custom_vjp=True):
         raise ValueError(f"xs_raw: want (..., T, n_in), got shape {np.shape(xs_raw)}")
     lead, (t, n) = np.shape(xs_raw)[:-2], np.shape(xs_raw)[-2:]
     nm = est.norm
-    xn = ((xs_raw - nm.x_mean) / nm.x_std).reshape((-1, t, n))
+    xn = ((xs_raw - nm.x_mean) / nm.x_std).astype(_dtype(est)).reshape((-1, t, n))
     if carry is None:
         carry = init_carry(est, (xn.shape[0],))
     else:
@@ -463,7 +468,7 @@ def save(path, est: Estimator, extra: dict | None = None):
 
 
 def _shapes(tree):
-    return jax.tree.map(lambda a: (tuple(np.shape(a)), str(np.asarray(a).dtype)), tree)
+    return jax.tree.map(lambda a: (tuple(a.shape), str(a.dtype)), tree)
 
 
 def load(path):
@@ -498,9 +503,8 @@ def load(path):
         state = serialization.msgpack_restore(blob)
     except Exception as e:  # msgpack raises several unrelated types on garbage
         raise ValueError(f"{w_path}: corrupt (cannot decode msgpack: {e})") from None
-    template = init(jax.random.key(0), config)
-    want = {"params": _to_numpy(template.params),
-            "norm": serialization.to_state_dict(_to_numpy(template.norm))}
+    template = jax.eval_shape(lambda: init(jax.random.key(0), config))  # shapes only
+    want = {"params": template.params, "norm": serialization.to_state_dict(template.norm)}
     try:
         ok = _shapes(state) == _shapes(want)
     except Exception:

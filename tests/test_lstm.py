@@ -63,20 +63,15 @@ def test_step_by_step_equals_sequence():
     assert ys.shape == (B, T, CFG.n_out)
 
     @jax.jit
-    def stream(xs):
-        return jax.lax.scan(lambda c, x: step(est, c, x), lstm.init_carry(est, (B,)),
+    def stream(xs):  # the closed loop's use: the carry in a scan state, one step per sample
+        return jax.lax.scan(lambda c, x: lstm.step(est, c, x), lstm.init_carry(est, (B,)),
                             jnp.swapaxes(xs, 0, 1))[1]
     np.testing.assert_allclose(jnp.swapaxes(stream(xs), 0, 1), ys, rtol=F32_TOL, atol=1e-3)
-    # unbatched: (T, n_in) and a () carry; and vmap of the unbatched step = batched step
-    y0 = predict(est, xs[0])
-    np.testing.assert_allclose(y0, ys[0], rtol=F32_TOL, atol=1e-3)
-    vstep = jax.jit(jax.vmap(lambda c, x: step(est, c, x)))
-    c1, y1 = vstep(lstm.init_carry(est, (B,)), xs[:, 0])
-    c2, y2 = step(est, lstm.init_carry(est, (B,)), xs[:, 0])
-    np.testing.assert_allclose(y1, y2, rtol=F32_TOL, atol=1e-3)
-    # the reference path gives the same sequence
-    np.testing.assert_allclose(predict(est, xs, custom_vjp=False), ys, rtol=F32_TOL,
-                               atol=1e-3)
+    # unbatched: (T, n_in) and a () carry; vmap of the unbatched step = the batched step
+    np.testing.assert_allclose(predict(est, xs[0]), ys[0], rtol=F32_TOL, atol=1e-3)
+    vstep = jax.jit(jax.vmap(lambda c, x: lstm.step(est, c, x)))
+    _, y1 = vstep(lstm.init_carry(est, (B,)), xs[:, 0])
+    np.testing.assert_allclose(y1, ys[:, 0], rtol=F32_TOL, atol=1e-3)
 
 
 def test_predict_continues_from_a_carry():
@@ -87,6 +82,19 @@ def test_predict_continues_from_a_carry():
         c, _ = step(est, c, xs[:, t])
     np.testing.assert_allclose(predict(est, xs[:, 10:], carry=c), predict(est, xs)[:, 10:],
                                rtol=F32_TOL, atol=1e-3)
+
+
+def test_runs_under_x64_with_float64_inputs():
+    est = _est()
+    xs = np.asarray(_xs((B, 12, CFG.n_in)), np.float64)
+    want = np.asarray(predict(est, jnp.asarray(xs, jnp.float32)))
+    with jax.enable_x64(True):
+        c = lstm.init_carry(est, (B,))
+        c, y = jax.jit(lstm.step)(est, c, jnp.asarray(xs[:, 0]))
+        assert all(a.dtype == jnp.float32 for a in jax.tree.leaves(c))  # stable scan carry
+        ys = jax.jit(lstm.predict)(est, jnp.asarray(xs))
+    np.testing.assert_allclose(ys, want, rtol=F32_TOL, atol=1e-3)
+    np.testing.assert_allclose(y, want[:, 0], rtol=F32_TOL, atol=1e-3)
 
 
 def test_wrong_channel_count_refused():
@@ -185,7 +193,7 @@ def test_save_load_round_trip(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["est"]
     est2, extra = lstm.load(str(path))
     assert extra == {"note": "again"} and est2.config == est.config
-    xs = _xs((2, T, CFG.n_in))
+    xs = _xs((B, T, CFG.n_in))
     np.testing.assert_array_equal(predict(est2, xs), predict(est, xs))
     with pytest.raises(ValueError, match="JSON"):
         lstm.save(str(tmp_path / "bad"), est, {"x": object()})

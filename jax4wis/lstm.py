@@ -18,13 +18,14 @@ Initialisation follows MATLAB's ``lstmLayer`` defaults (the paper trains in MATL
 Glorot-uniform input weights, orthogonal recurrent weights, forget-gate bias 1, other
 biases 0; the head is a Flax ``Dense`` (LeCun-normal kernel, zero bias).
 
-Two implementations of one layer's sequence function, with identical forward values:
-``lstm_sequence`` (a ``jax.custom_vjp``: the forward scan saves gates and cell states; the
-backward scan carries only (dh, dc) and the weight gradients are formed after it as one
-matmul each over all time steps and batch rows) is what training uses, because on this
-CPU it was as fast as or faster than Flax's built-in cells where plain autodiff of the scan
-was slower (see ``bench/lstm.py``); ``lstm_sequence_reference`` is a plain ``lax.scan`` of
-:func:`lstm_cell`, differentiated by JAX, kept as the reference the tests compare against.
+Two implementations of one layer's sequence function, with identical values:
+``lstm_sequence`` (a ``jax.custom_vjp``: the forward scan saves cell states and gate
+activations; the backward scan carries only (dh, dc), and the weight gradients are formed
+after it as one matmul over all time steps and batch rows) is what training uses;
+``lstm_sequence_reference`` is a plain ``lax.scan`` of :func:`lstm_cell`, differentiated by
+JAX, kept as the reference the tests compare against (and the forward path of inference).
+On this shared 2-core CPU the two, and Flax's ``OptimizedLSTMCell``, train within
+measurement noise of each other; single-thread PyTorch was faster (``bench/lstm.py``).
 
 In the closed loop the estimator runs one step per control period (:func:`step`), the carry
 kept in the loop state; the loop's rate must equal ``LSTMConfig.rate_hz``.
@@ -146,7 +147,7 @@ def lstm_sequence_reference(wi, wh, b, carry, xs):
     return jax.lax.scan(lambda cr, x: lstm_cell(wi, wh, b, cr, x), carry, xs)
 
 
-_UNROLL = 2  # scan steps per loop iteration in the training path (measured ~5 % faster)
+_UNROLL = 2  # scan steps per loop iteration in the training path (1 vs 2: within noise)
 
 
 def _forward(wi, wh, b, carry, xs):

@@ -80,6 +80,7 @@ def test_gp_fit_finite_with_duplicate_points_and_improves_objective():
         start = gp.neg_log_posterior(gp.prior_centre(2, cfg), data, cfg)
         mean, var = gp.predict(gp.posterior(p, data), jnp.asarray(x))
         nlp, start = float(nlp), float(start)
+        mean, var = np.asarray(mean), np.asarray(var)
     assert np.isfinite(nlp) and nlp <= start
     assert np.all(np.isfinite(mean)) and np.all(var > 0)
     assert np.all(np.asarray(p.lengthscale) >= cfg.lengthscale_floor)

@@ -11,10 +11,13 @@ Symbols: ``l`` (D,) [unit-cube] length scales (ARD), ``s_f^2`` [-] signal varian
 
 Hyperparameters maximise  ln p(y | theta) + ln p(theta)  with log-normal priors:
 
-* ``ln l_d ~ N(sqrt2 + ln(D)/2, sqrt3)``: the dimension-scaled prior of Hvarfner,
-  Hellsten & Nardi (2024, "Vanilla Bayesian optimization performs great in high
-  dimensions", the BoTorch default); longer length scales in more dimensions keep the
-  model from overfitting. A floor ``l >= lengthscale_floor`` bounds the wiggliness.
+* ``ln l_d ~ N(c + ln(D)/2, s)``: length scales grow as sqrt(D), as in the
+  dimension-scaled prior of Hvarfner, Hellsten & Nardi (2024, "Vanilla Bayesian
+  optimization performs great in high dimensions", BoTorch's default, which has
+  c = sqrt2, s = sqrt3). The default here, c = -0.3, s = 1.3 (median l = 0.74 sqrt(D)
+  in the unit cube), was picked on Branin and Hartmann6 at 25-50 evaluations, where
+  BoTorch's centre (l ~ 10 in 6-D) left whole dimensions unmodelled and the search
+  no better than random. A floor ``l >= lengthscale_floor`` bounds the wiggliness.
 * ``ln s_f^2 ~ N(0, 1)`` (standardised outputs have unit variance).
 * noise: fixed ``noise_floor`` (deterministic objectives) or ``ln s_n^2 ~ N(-4, 1)``
   bounded below by ``noise_floor`` (noisy objectives).
@@ -58,6 +61,7 @@ class GPConfig:
       noise_floor: [-] smallest noise variance (standardised y); the jitter.
       noise_max: [-] largest noise variance for noisy objectives.
       noise_prior: (loc, scale) of ln s_n^2 (noisy objectives only).
+      lengthscale_prior: (offset, scale): ln l_d ~ N(offset + ln(D)/2, scale).
       lengthscale_floor: [unit cube] smallest length scale.
       lengthscale_max: [unit cube] largest length scale (a dimension that matters
         nothing ends up here).
@@ -72,6 +76,7 @@ class GPConfig:
     noise_floor: float = 1e-6
     noise_max: float = 1.0
     noise_prior: tuple = (-4.0, 1.0)
+    lengthscale_prior: tuple = (-0.3, 1.3)
     lengthscale_floor: float = 0.01
     lengthscale_max: float = 100.0
     signal_bounds: tuple = (0.05, 20.0)
@@ -156,7 +161,7 @@ def constrain(raw, cfg: GPConfig) -> GPParams:
 
 def prior_centre(dim: int, cfg: GPConfig):
     """(D + 2,) raw vector at the prior medians (clipped into the boxes)."""
-    ls = jnp.full((dim,), math.exp(math.sqrt(2.0) + 0.5 * math.log(dim)))
+    ls = jnp.full((dim,), math.exp(cfg.lengthscale_prior[0] + 0.5 * math.log(dim)))
     ls = jnp.clip(ls, cfg.lengthscale_floor, cfg.lengthscale_max)
     return jnp.concatenate([_unbox(ls, cfg.lengthscale_floor, cfg.lengthscale_max),
                             _unbox(jnp.ones(1), *cfg.signal_bounds),
@@ -167,7 +172,7 @@ def prior_centre(dim: int, cfg: GPConfig):
 def log_prior(p: GPParams, cfg: GPConfig):
     """Sum of log-normal log densities (in the log variables, constants dropped)."""
     dim = p.lengthscale.shape[0]
-    mu, sd = math.sqrt(2.0) + 0.5 * math.log(dim), math.sqrt(3.0)
+    mu, sd = cfg.lengthscale_prior[0] + 0.5 * math.log(dim), cfg.lengthscale_prior[1]
     lp = -0.5 * jnp.sum(((jnp.log(p.lengthscale) - mu) / sd) ** 2)
     lp = lp - 0.5 * jnp.log(p.signal_var) ** 2
     if not cfg.deterministic:

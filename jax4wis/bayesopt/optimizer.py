@@ -75,8 +75,9 @@ def _as_float(v):
 
 
 def _check_seed(seed):
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or \
+            not 0 <= seed < 2 ** 32:
+        raise ValueError(f"seed must be an int in [0, 2**32), got {seed!r}")
     return int(seed)
 
 
@@ -109,6 +110,7 @@ class Optimizer:
         self.config = config
         self._trials: list[Trial] = []
         self._pending = None  # (index, params, phase, log_ei, gp_raw)
+        self._centre = None  # GP prior centre (raw), computed on first use
         self._candidates = qmc.halton(config.n_candidates, space.ndim, self.seed, stream=0)
 
     # ---- state ----
@@ -159,15 +161,20 @@ class Optimizer:
                      if tr.gp_raw is not None and len(tr.gp_raw) == self.space.ndim + 2),
                     None)
         with jax.enable_x64(True):
-            key = jax.random.fold_in(jax.random.key(self.seed), t)
-            data = gp.GPData(jnp.asarray(xp), jnp.asarray(yp), jnp.asarray(mask))
-            warm = (gp.prior_centre(self.space.ndim, self.config.gp) if warm is None
-                    else jnp.asarray(warm, jnp.float64))
-            out = propose(key, data, jnp.asarray(self._candidates), warm, self.space,
-                          self.config)
-            u = np.asarray(out["u"], np.float64)
-            lei = float(out["log_ei"])
-            raw = [float(v) for v in np.asarray(out["raw"], np.float64)]
+            # one dispatch per ask: NumPy in, one device_get out (each extra eager op
+            # costs a thread hand-off, which dominates on a loaded machine)
+            data = gp.GPData(xp, yp, mask)
+            if warm is None:
+                if self._centre is None:
+                    self._centre = np.asarray(gp.prior_centre(self.space.ndim,
+                                                              self.config.gp))
+                warm = self._centre
+            warm = np.asarray(warm, np.float64)
+            out = jax.device_get(propose(np.array([self.seed, t], np.uint32), data,
+                                         self._candidates, warm, self.space, self.config))
+        u = np.asarray(out["u"], np.float64)
+        lei = float(out["log_ei"])
+        raw = [float(v) for v in np.asarray(out["raw"], np.float64)]
         if not (np.all(np.isfinite(u)) and np.all(np.isfinite(raw))):
             raise FloatingPointError(f"GP-EI proposal is not finite (trial {t}): u={u}, "
                                      f"gp_raw={raw}")

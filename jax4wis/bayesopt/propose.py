@@ -155,11 +155,14 @@ def _local_search(score, u0, space: Space, cfg: BOConfig):
 
 
 @functools.partial(jax.jit, static_argnames=("space", "cfg"))
-def propose(key, data: gp.GPData, candidates, warm, space: Space, cfg: BOConfig):
+def propose(seed_and_index, data: gp.GPData, candidates, warm, space: Space,
+            cfg: BOConfig):
     """Next point to evaluate.
 
     Args:
-      key: PRNG key of this trial (fit restarts and the candidate shift).
+      seed_and_index: (2,) uint32 [seed, trial index]; the trial's key is
+        ``fold_in(key(seed), index)`` (fit restarts and the candidate shift). Built
+        inside so that one ask is one dispatch.
       data: padded training data (u in the unit cube, standardised y), float64.
       candidates: (C, D) [unit cube] base quasi-random set (rotated here per key).
       warm: (D + 2,) raw GP hyperparameters to start the fit from (the last fit, or
@@ -171,6 +174,7 @@ def propose(key, data: gp.GPData, candidates, warm, space: Space, cfg: BOConfig)
       [standardised-y units], ``gp`` the fitted GPParams, ``raw`` (D + 2,) the same
       unconstrained (the next proposal's ``warm``), ``nlp`` () the fit objective.
     """
+    key = jax.random.fold_in(jax.random.key(seed_and_index[0]), seed_and_index[1])
     k_fit, k_shift = jax.random.split(key)
     params, raw, nlp = gp.fit(k_fit, data, cfg.gp, warm)
     post = gp.posterior(params, data)

@@ -1,0 +1,271 @@
+"""GP-EI Bayesian optimisation: simple regret and time per iteration against peers.
+
+Same functions, seeds, budgets and initial-design size for every optimiser:
+
+* ``jax4wis``: ``jax4wis.bayesopt.Optimizer`` (ask/tell, float64 GP-EI in JAX).
+* ``optuna-gp``: ``optuna.samplers.GPSampler(deterministic_objective=True)`` (torch).
+* ``skopt-gp``: ``skopt.gp_minimize(acq_func="EI")`` (scikit-learn GP).
+* ``bayes_opt``: ``bayes_opt.BayesianOptimization`` with its EI (continuous only).
+
+Peers are optional (a separate environment; rows say "not installed"). Simple regret
+after k evaluations is ``min(f_1..f_k) - f*``; time per iteration is the optimiser's
+own wall time per GP-phase proposal (objective time excluded; ours after compilation,
+whose time is reported apart from a warm-up run on another seed).
+
+    python bench/bayesopt.py                       # writes bench/results/bayesopt.json
+    python bench/bayesopt.py --seeds 3 --functions branin --peers optuna-gp
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import time
+
+import numpy as np
+
+import _results  # noqa: E402  (bench/ is on sys.path when run as a script)
+from jax4wis import bayesopt as bo
+
+
+# ---------------------------------------------------------------- test functions
+def branin(p):
+    x1, x2 = p["x1"], p["x2"]
+    b, c, t = 5.1 / (4 * math.pi ** 2), 5 / math.pi, 1 / (8 * math.pi)
+    return (x2 - b * x1 ** 2 + c * x1 - 6) ** 2 + 10 * (1 - t) * math.cos(x1) + 10
+
+
+_H6_A = np.array([[10, 3, 17, 3.5, 1.7, 8], [0.05, 10, 17, 0.1, 8, 14],
+                  [3, 3.5, 1.7, 10, 17, 8], [17, 8, 0.05, 10, 0.1, 14]])
+_H6_P = 1e-4 * np.array([[1312, 1696, 5569, 124, 8283, 5886],
+                         [2329, 4135, 8307, 3736, 1004, 9991],
+                         [2348, 1451, 3522, 2883, 3047, 6650],
+                         [4047, 8828, 8732, 5743, 1091, 381]])
+_H6_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
+
+
+def hartmann6(p):
+    x = np.array([p[f"x{i}"] for i in range(6)])
+    return float(-np.sum(_H6_ALPHA * np.exp(-np.sum(_H6_A * (x - _H6_P) ** 2, axis=1))))
+
+
+def rosenbrock4(p):
+    x = np.array([p[f"x{i}"] for i in range(4)])
+    return float(np.sum(100 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2))
+
+
+FUNCTIONS = {
+    "branin": (bo.Space((bo.Real("x1", -5.0, 10.0), bo.Real("x2", 0.0, 15.0))), branin,
+               0.397887357729739),
+    "hartmann6": (bo.Space(tuple(bo.Real(f"x{i}", 0.0, 1.0) for i in range(6))),
+                  hartmann6, -3.32236801141551),
+    "rosenbrock4": (bo.Space(tuple(bo.Real(f"x{i}", -5.0, 10.0) for i in range(4))),
+                    rosenbrock4, 0.0),
+}
+
+
+# ---------------------------------------------------------------- runners
+def run_jax4wis(space, f, budget, seed, n_initial):
+    opt = bo.Optimizer(space, seed, n_initial=n_initial)
+    values, times = [], []
+    for _ in range(budget):
+        t0 = time.perf_counter()
+        p = opt.ask()
+        dt = time.perf_counter() - t0
+        if opt._pending[2] == "gp":
+            times.append(dt)
+        v = f(p)
+        opt.tell(p, v)
+        values.append(v)
+    return values, times
+
+
+def run_optuna(space, f, budget, seed, n_initial):
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    sampler = optuna.samplers.GPSampler(seed=seed, n_startup_trials=n_initial,
+                                        deterministic_objective=True)
+    study = optuna.create_study(sampler=sampler)
+    values, times = [], []
+    for k in range(budget):
+        t0 = time.perf_counter()
+        trial = study.ask()
+        p = {d.name: (trial.suggest_int(d.name, d.lo, d.hi, log=d.log)
+                      if isinstance(d, bo.Integer) else
+                      trial.suggest_float(d.name, d.lo, d.hi, log=d.log))
+             for d in space.dims}
+        dt = time.perf_counter() - t0  # GPSampler works in ask / suggest
+        v = f(p)
+        study.tell(trial, v)
+        values.append(v)
+        if k >= n_initial:
+            times.append(dt)
+    return values, times
+
+
+def run_skopt(space, f, budget, seed, n_initial):
+    import skopt
+
+    dims = [skopt.space.Integer(d.lo, d.hi, prior="log-uniform" if d.log else "uniform",
+                                name=d.name) if isinstance(d, bo.Integer) else
+            skopt.space.Real(d.lo, d.hi, prior="log-uniform" if d.log else "uniform",
+                             name=d.name) for d in space.dims]
+    values, stamps = [], []
+
+    def obj(x):
+        stamps.append(time.perf_counter())
+        v = f({d.name: (int(xi) if isinstance(d, bo.Integer) else float(xi))
+               for d, xi in zip(space.dims, x)})
+        values.append(v)
+        return v
+
+    skopt.gp_minimize(obj, dims, n_calls=budget, n_initial_points=n_initial,
+                      acq_func="EI", random_state=seed)
+    # time between objective calls = the optimiser's proposal time
+    times = list(np.diff(stamps)[n_initial - 1:])
+    return values, times
+
+
+def run_bayes_opt(space, f, budget, seed, n_initial):
+    from bayes_opt import BayesianOptimization, acquisition
+
+    if any(isinstance(d, bo.Integer) or d.log for d in space.dims):
+        raise NotImplementedError("continuous linear spaces only in this bench")
+    values, stamps = [], []
+
+    def obj(**p):
+        stamps.append(time.perf_counter())
+        v = f(p)
+        values.append(v)
+        return -v  # bayes_opt maximises
+
+    opt = BayesianOptimization(obj, {d.name: (d.lo, d.hi) for d in space.dims},
+                               acquisition_function=acquisition.ExpectedImprovement(0.0),
+                               random_state=seed, verbose=0)
+    opt.maximize(init_points=n_initial, n_iter=budget - n_initial)
+    return values, list(np.diff(stamps)[n_initial - 1:])
+
+
+PEERS = {"optuna-gp": ("optuna", run_optuna), "skopt-gp": ("scikit-optimize", run_skopt),
+         "bayes_opt": ("bayesian-optimization", run_bayes_opt)}
+
+
+def _version(dist):
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _summary(runs, f_min, checkpoints):
+    out = {}
+    for k in checkpoints:
+        r = np.array([min(v[:k]) - f_min for v, _ in runs if len(v) >= k])
+        if r.size:
+            q1, med, q3 = np.percentile(r, [25, 50, 75])
+            out[str(k)] = {"median": float(med), "q25": float(q1), "q75": float(q3)}
+    t = np.concatenate([np.asarray(ts, float) for _, ts in runs])
+    out["s_per_iter_median"] = float(np.median(t)) if t.size else None
+    out["s_per_iter_mean"] = float(np.mean(t)) if t.size else None
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--functions", nargs="+", default=list(FUNCTIONS), choices=FUNCTIONS)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--budget", type=int, default=100)
+    ap.add_argument("--n-initial", type=int, default=10)
+    ap.add_argument("--peers", nargs="*", default=list(PEERS), choices=PEERS)
+    ap.add_argument("--peer-functions", nargs="*", default=None,
+                    help="functions the peers run on (default: all of --functions); "
+                    "skopt-gp and bayes_opt run only on the first of them")
+    ap.add_argument("--out", default=os.path.join(_results.RESULTS, "bayesopt.json"))
+    ap.add_argument("--append", action="store_true",
+                    help="keep rows of other functions already in --out (run the "
+                    "functions one call at a time)")
+    a = ap.parse_args(argv)
+    import jax
+
+    checkpoints = [k for k in (25, 50, 100) if k <= a.budget]
+    seeds = list(range(a.seeds))
+    load0 = os.getloadavg()
+    t_start = time.perf_counter()
+    rows = []
+    peer_fns = a.peer_functions if a.peer_functions is not None else a.functions
+    for fname in a.functions:
+        space, f, f_min = FUNCTIONS[fname]
+        # warm-up on another seed: compiles every padding bucket the runs will use
+        t0 = time.perf_counter()
+        _, warm_times = run_jax4wis(space, f, a.budget, 10_000, a.n_initial)
+        warm_total = time.perf_counter() - t0
+        runs = [run_jax4wis(space, f, a.budget, s, a.n_initial) for s in seeds]
+        steady = float(np.median([sum(ts) for _, ts in runs]))
+        row = {"function": fname, "optimizer": "jax4wis", "seeds": seeds,
+               "version": _version("jax4wis"),
+               "compile_s": round(sum(warm_times) - steady, 2),
+               "warmup_run_s": round(warm_total, 2), **_summary(runs, f_min, checkpoints),
+               "best_values": [float(min(v)) for v, _ in runs]}
+        rows.append(row)
+        _print_row(row, checkpoints)
+        for peer in a.peers:
+            dist, runner = PEERS[peer]
+            row = {"function": fname, "optimizer": peer, "version": _version(dist)}
+            if fname not in peer_fns or (peer != "optuna-gp" and fname != peer_fns[0]):
+                continue
+            if row["version"] is None:
+                row["status"] = "not installed"
+            else:
+                try:
+                    runs = [runner(space, f, a.budget, s, a.n_initial) for s in seeds]
+                    row.update({"seeds": seeds, **_summary(runs, f_min, checkpoints),
+                                "best_values": [float(min(v)) for v, _ in runs]})
+                except Exception as e:  # noqa: BLE001 (a broken peer is a row, not a crash)
+                    row["status"] = f"error: {type(e).__name__}: {e}"
+            rows.append(row)
+            _print_row(row, checkpoints)
+    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+               "device": jax.devices()[0].device_kind, "python": platform.python_version(),
+               "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+               **{k: _version(k) for k in ("jax", "numpy", "optuna", "torch", "scipy",
+                                            "scikit-optimize", "scikit-learn",
+                                            "bayesian-optimization")}}
+    result = {"benchmark": "bayesopt", "machine": machine,
+              "config": {"functions": a.functions, "peer_functions": peer_fns,
+                         "seeds": seeds, "budget": a.budget, "n_initial": a.n_initial,
+                         "checkpoints": checkpoints, "jax4wis_config": "BOConfig() defaults",
+                         "optuna": "GPSampler(deterministic_objective=True)",
+                         "skopt": "gp_minimize(acq_func='EI')",
+                         "bayes_opt": "ExpectedImprovement(xi=0)"},
+              "total_s": round(time.perf_counter() - t_start, 1), "rows": rows}
+    if a.append and os.path.exists(a.out):
+        with open(a.out) as fh:
+            old = json.load(fh)
+        kept = [r for r in old["rows"] if r["function"] not in a.functions]
+        result["rows"] = kept + rows
+        result["config"]["functions"] = sorted({r["function"] for r in result["rows"]})
+        result["runs"] = old.get("runs", [old["machine"] | {"total_s": old["total_s"]}])
+        result["runs"].append(machine | {"functions": a.functions,
+                                         "total_s": result["total_s"]})
+    _results.write(result, a.out)
+
+
+def _print_row(r, checkpoints):
+    if "status" in r:
+        print(f"{r['function']:12} {r['optimizer']:10} {r['status']}", flush=True)
+        return
+    cells = " ".join(f"{r[str(k)]['median']:9.2e} [{r[str(k)]['q25']:.1e},{r[str(k)]['q75']:.1e}]"
+                     for k in checkpoints if str(k) in r)
+    t = r["s_per_iter_median"]
+    extra = f" compile {r['compile_s']:.1f} s" if "compile_s" in r else ""
+    print(f"{r['function']:12} {r['optimizer']:10} regret@{checkpoints}: {cells} "
+          f"| {t:.4f} s/iter{extra}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -54,7 +54,7 @@ import numpy as np
 import optax
 from flax import serialization
 
-from jax4wis import datagen, lstm
+from jax4wis import datagen, lstm, sensors
 from jax4wis.params import WHEELS
 
 _PAPER_RATE_HZ = 1000.0  # the paper's data: 1 kHz (Section II-C)
@@ -218,15 +218,45 @@ def _check_rate(meta, config, data_dir):
                          f"estimator must run at the rate it was trained at")
 
 
-def _squared_errors(est_params, norm, config, data_dir, scenarios, batch=64):
+@jax.jit
+def _add_noise(xs, keys, std):
+    """xs (B, T, n) + white Gaussian noise of per-channel std (n,), one key per row."""
+    return xs + std * jax.vmap(lambda k: jax.random.normal(k, xs.shape[1:], xs.dtype))(keys)
+
+
+def input_noise_std(config: lstm.LSTMConfig, noise_case: int) -> np.ndarray:
+    """(n_in,) [SI] Table VI noise std of each input channel for ``noise_case`` 0, 1 or 2
+    (``sensors.noise_spec("lstm", case)``; channels it does not list get none)."""
+    spec = sensors.noise_spec("lstm", noise_case)
+    std = []
+    for c in config.input_channels:
+        if c.startswith("omega_"):
+            std.append(float(np.asarray(spec.omega)[WHEELS.index(c[len("omega_"):])]))
+        else:
+            std.append(float(np.asarray(getattr(spec, c))) if c in spec._fields else 0.0)
+    return np.asarray(std, np.float32)
+
+
+def _squared_errors(est_params, norm, config, data_dir, scenarios, batch=64, noise_case=0,
+                    seed=0):
     """Per-channel sums of squared error [N^2] and [normalised^2] over whole sequences,
-    and the sample count per channel."""
+    and the sample count per channel. Optional Table VI input noise keyed by
+    ``fold_in(key(seed), scenario position)``."""
     se = np.zeros(config.n_out)
     se_n = np.zeros(config.n_out)
     count = 0
     ystd = np.asarray(norm.y_std, np.float64)
-    for x, y, n in _sequences(data_dir, scenarios, config, min(batch, len(scenarios))):
-        yhat = np.asarray(_predict(est_params, norm, jnp.asarray(x), config), np.float64)[:n]
+    batch = min(batch, len(scenarios))
+    std = jnp.asarray(input_noise_std(config, noise_case)) if noise_case else None
+    root = jax.random.key(seed)
+    for b0, (x, y, n) in zip(range(0, len(scenarios), batch),
+                             _sequences(data_dir, scenarios, config, batch)):
+        x = jnp.asarray(x)
+        if std is not None:
+            pos = list(scenarios[b0:b0 + n]) + [scenarios[b0]] * (len(x) - n)
+            keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(pos))
+            x = _add_noise(x, keys, std)
+        yhat = np.asarray(_predict(est_params, norm, x, config), np.float64)[:n]
         e2 = (yhat - np.asarray(y[:n], np.float64)) ** 2
         se += e2.sum((0, 1))
         se_n += (e2 / ystd ** 2).sum((0, 1))
@@ -234,7 +264,8 @@ def _squared_errors(est_params, norm, config, data_dir, scenarios, batch=64):
     return se, se_n, count
 
 
-def evaluate(est: lstm.Estimator, data_dir, scenarios=None, batch=64) -> dict:
+def evaluate(est: lstm.Estimator, data_dir, scenarios=None, batch=64, noise_case=0,
+             seed=0) -> dict:
     """Per-wheel RMSE (eq. 57) over whole sequences streamed from t = 0.
 
     RMSE of each channel is ``sqrt(mean over every scenario and sample of (F - F_hat)^2)``.
@@ -244,10 +275,13 @@ def evaluate(est: lstm.Estimator, data_dir, scenarios=None, batch=64) -> dict:
       data_dir: data set folder at ``est.config.rate_hz``.
       scenarios: scenario positions (0..written-1) to use; default all.
       batch: scenarios per compiled call.
+      noise_case: 0 (none), 1 or 2: Table VI white Gaussian noise added to the inputs,
+        keyed by ``seed`` and the scenario position (as ``ekf.evaluate`` does for Table V).
+      seed: noise seed.
     Returns:
       ``{"rmse_N": {channel: [N]}, "rmse_fx_N": {FL..RR: [N]}, "rmse_fy_N": {...},
-      "scenarios": n, "samples": per-channel count}``; the fx/fy keys appear when those
-      channels are targets.
+      "scenarios": n, "samples": T per scenario, "samples_total": n * T}``; the fx/fy keys
+      appear when those channels are targets.
     """
     meta = _metadata(data_dir)
     _check_rate(meta, est.config, data_dir)
@@ -258,14 +292,18 @@ def evaluate(est: lstm.Estimator, data_dir, scenarios=None, batch=64) -> dict:
     bad = [s for s in scenarios if not 0 <= s < n_all]
     if bad:
         raise ValueError(f"evaluate: scenario positions {bad} outside 0..{n_all - 1}")
-    se, _, count = _squared_errors(est.params, est.norm, est.config, data_dir, scenarios, batch)
+    if noise_case not in (0, 1, 2):
+        raise ValueError(f"noise_case: 0, 1 or 2, got {noise_case!r}")
+    se, _, count = _squared_errors(est.params, est.norm, est.config, data_dir, scenarios, batch,
+                                   noise_case, seed)
     rmse = np.sqrt(se / count)
     out = {"rmse_N": {c: float(v) for c, v in zip(est.config.target_channels, rmse)}}
     for kind in ("fx", "fy"):
         names = [f"{kind}_{w}" for w in WHEELS]
         if all(n in out["rmse_N"] for n in names):
             out[f"rmse_{kind}_N"] = {w: out["rmse_N"][f"{kind}_{w}"] for w in WHEELS}
-    out.update(scenarios=len(scenarios), samples=int(count))
+    out.update(scenarios=len(scenarios), samples=int(count // len(scenarios)),
+               samples_total=int(count))
     return out
 
 

@@ -171,9 +171,21 @@ def test_evaluate_equals_numpy_rmse(data, full_run):
     for k, w in enumerate(("FL", "FR", "RL", "RR")):
         assert np.isclose(ev["rmse_fx_N"][w], rmse[k], rtol=1e-5)
         assert np.isclose(ev["rmse_fy_N"][w], rmse[4 + k], rtol=1e-5)
-    assert ev["scenarios"] == 3 and ev["samples"] == 3 * 400
+    assert ev["scenarios"] == 3 and ev["samples"] == 400 and ev["samples_total"] == 3 * 400
     with pytest.raises(ValueError, match="outside"):
         training.evaluate(est, data, [6])
+    # Table VI input noise: keyed by seed and scenario position, so reproducible, and the
+    # same scenario gets the same noise whatever else is evaluated with it
+    std = training.input_noise_std(NET, 2)
+    assert std.shape == (5,) and np.all(std > 0)
+    n1 = training.evaluate(est, data, sel, batch=2, noise_case=2, seed=4)
+    assert n1 == training.evaluate(est, data, sel, batch=2, noise_case=2, seed=4)
+    assert n1["rmse_fy_N"] != ev["rmse_fy_N"]
+    a = training.evaluate(est, data, [0, 5], batch=2, noise_case=2, seed=4)["rmse_N"]
+    b = training.evaluate(est, data, [5, 0], batch=1, noise_case=2, seed=4)["rmse_N"]
+    assert all(np.isclose(a[c], b[c], rtol=1e-6) for c in a)
+    with pytest.raises(ValueError, match="noise_case"):
+        training.evaluate(est, data, sel, noise_case=3)
 
 
 def test_paper_config_and_schedule():

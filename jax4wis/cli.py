@@ -197,6 +197,8 @@ def _build_parser():
     c.add_argument("--seed", type=int, default=0, help="seed of the random scenarios")
     _output_args(c)
 
+    sub.add_parser("train", add_help=False,
+                   help="train the LSTM tire-force estimator (see jax4wis train --help)")
     e = sub.add_parser("evaluate", help="tire-force RMSE of the EKF and the LSTM (Table III)",
                        description="Per-wheel tire-force RMSE (eq. 57, newtons) of the EKF and "
                        "the LSTM on held-out scenarios of a data set from `jax4wis generate` "
@@ -504,6 +506,10 @@ def _cmd_generate(a):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:  # its own parser (shared with train/train_lstm.py)
+        from jax4wis import train_cli
+        return train_cli.main(argv[1:])
     parser = _build_parser()
     try:
         a = parser.parse_args(argv)

@@ -114,3 +114,73 @@ def test_simulate_writes_results_with_the_design_keys(capsys, tmp_path, extra):
     assert res["config"]["controller"] == "4wisd-dyc"
     pngs = {"sweep.png"} if extra else {"path.png", "controls.png", "phase.png"}
     assert pngs <= set(os.listdir(out))
+
+
+def test_simulate_with_each_estimator_and_noise(capsys, tmp_path):
+    """The EKF and the shipped LSTM plug into simulate; noise is recorded in the config."""
+    for est in ("ekf", "lstm"):
+        out = tmp_path / est
+        code, stdout, err = _run(capsys, "simulate", "--estimator", est, "--noise-case", "1",
+                                 "--seconds", "0.3", "--weights", "tuned", "--out", str(out))
+        assert code == 0, err
+        res = json.loads((out / "results.json").read_text())
+        assert res["config"]["estimator"] == est and res["config"]["noise_case"] == 1
+        assert (out / "forces.png").exists()
+        m = res["runs"][0]["metrics"]
+        assert set(m["rmse_fy_N"]) == {"FL", "FR", "RL", "RR"}
+
+
+def test_missing_or_corrupt_lstm_is_one_clear_line(capsys, tmp_path):
+    code, _, err = _run(capsys, "simulate", "--estimator", "lstm", "--lstm", str(tmp_path / "no"),
+                        "--out", str(tmp_path / "o"))
+    assert code == 2 and "--lstm" in err and len(err.strip().splitlines()) == 1, err
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    src = os.path.join(os.path.dirname(cli.__file__), "weights", "lstm")
+    (bad / "config.json").write_text(open(os.path.join(src, "config.json")).read())
+    (bad / "weights.msgpack").write_bytes(b"\x00garbage")
+    code, _, err = _run(capsys, "simulate", "--estimator", "lstm", "--lstm", str(bad),
+                        "--out", str(tmp_path / "o"))
+    assert code == 2 and "weights.msgpack" in err and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "held_out"
+    assert cli.main(["generate", "--scenarios", "3", "--seconds", "2", "--rate-hz", "100",
+                     "--seed", "5", "--chunk", "3", "--no-progress", "--out", str(out)]) == 0
+    return str(out)
+
+
+def test_evaluate_prints_table_iii_and_its_ekf_rmse_is_rederived(capsys, tmp_path, held_out):
+    import jax
+    import jax.numpy as jnp
+
+    from jax4wis import datagen, ekf, sensors
+    from jax4wis.params import VehicleParams
+
+    code, stdout, err = _run(capsys, "evaluate", "--data", held_out, "--out",
+                             str(tmp_path / "ev"))
+    assert code == 0, err
+    rows = [ln.split()[0] + " " + ln.split()[1] for ln in stdout.splitlines()[2:]]
+    assert rows == ["EKF (ours)", "LSTM (ours)", "EKF (paper)", "LSTM (paper)"]
+    res = json.loads((tmp_path / "ev" / "evaluation.json").read_text())["results"]
+    # the EKF's numbers again, from ekf.run on the raw arrays
+    sens = np.load(os.path.join(held_out, "shard_00000.sensors.npy"))
+    truth = np.load(os.path.join(held_out, "shard_00000.truth.npy"))
+    forces = np.load(os.path.join(held_out, "shard_00000.forces.npy"))
+    cols = list(datagen.GROUPS["truth"])
+    u = truth[:, :, [cols.index(f"steer_{w}") for w in "FL FR RL RR".split()]
+              + [cols.index(f"torque_{w}") for w in "FL FR RL RR".split()]]
+    names = list(sensors.CHANNELS)
+    y = sens[:, :, [names.index(c) for c in ("vx", "vy", "ax", "ay", "yaw_rate", "omega_FL",
+                                              "omega_FR", "omega_RL", "omega_RR")]]
+    run = jax.vmap(lambda yy, uu: ekf.run(VehicleParams(), ekf.EKFConfig(), yy, uu, 0.01)[1])
+    xs = np.asarray(run(jnp.asarray(y), jnp.asarray(u)), np.float64)
+    rmse = np.sqrt(np.mean((xs[:, :, 7:15] - forces) ** 2, axis=(0, 1)))
+    got = [res["ekf"]["rmse_fx_N"][w] for w in ("FL", "FR", "RL", "RR")] + [
+        res["ekf"]["rmse_fy_N"][w] for w in ("FL", "FR", "RL", "RR")]
+    np.testing.assert_allclose(got, rmse, rtol=1e-4)
+    code, _, err = _run(capsys, "evaluate", "--data", held_out, "--estimators", "ukf")
+    assert code == 2 and "--estimators" in err

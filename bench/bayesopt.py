@@ -30,6 +30,7 @@ import numpy as np
 
 import _results  # noqa: E402  (bench/ is on sys.path when run as a script)
 from jax4wis import bayesopt as bo
+from jax4wis.bayesopt.propose import bucket
 
 
 # ---------------------------------------------------------------- test functions
@@ -69,7 +70,7 @@ FUNCTIONS = {
 
 
 # ---------------------------------------------------------------- runners
-def run_jax4wis(space, f, budget, seed, n_initial):
+def run_jax4wis(space, f, budget, seed, n_initial, buckets=None):
     opt = bo.Optimizer(space, seed, n_initial=n_initial)
     values, times = [], []
     for _ in range(budget):
@@ -78,6 +79,9 @@ def run_jax4wis(space, f, budget, seed, n_initial):
         dt = time.perf_counter() - t0
         if opt._pending[2] == "gp":
             times.append(dt)
+            if buckets is not None:  # (padding bucket, time): compile = first of each
+                n_ok = sum(t.status == "ok" for t in opt.trials)
+                buckets.append((bucket(n_ok), dt))
         v = f(p)
         opt.tell(p, v)
         values.append(v)
@@ -202,13 +206,18 @@ def main(argv=None):
         space, f, f_min = FUNCTIONS[fname]
         # warm-up on another seed: compiles every padding bucket the runs will use
         t0 = time.perf_counter()
-        _, warm_times = run_jax4wis(space, f, a.budget, 10_000, a.n_initial)
+        warm = []
+        run_jax4wis(space, f, a.budget, 10_000, a.n_initial, warm)
         warm_total = time.perf_counter() - t0
+        # compile time: first ask of each padding bucket minus that bucket's median
+        compile_s = 0.0
+        for bk in sorted({b for b, _ in warm}):
+            ts = [t for b, t in warm if b == bk]
+            compile_s += ts[0] - (float(np.median(ts[1:])) if len(ts) > 1 else 0.0)
         runs = [run_jax4wis(space, f, a.budget, s, a.n_initial) for s in seeds]
-        steady = float(np.median([sum(ts) for _, ts in runs]))
         row = {"function": fname, "optimizer": "jax4wis", "seeds": seeds,
                "version": _version("jax4wis"),
-               "compile_s": round(sum(warm_times) - steady, 2),
+               "compile_s": round(compile_s, 2),
                "warmup_run_s": round(warm_total, 2), **_summary(runs, f_min, checkpoints),
                "best_values": [float(min(v)) for v, _ in runs]}
         rows.append(row)

@@ -66,8 +66,8 @@ class GPConfig:
       lengthscale_max: [unit cube] largest length scale (a dimension that matters
         nothing ends up here).
       signal_bounds: [-] (lo, hi) of s_f^2.
-      n_screen: random starts (around the prior centre) scored before fitting.
-      n_restarts: L-BFGS runs at once (vmapped), from the best-scored starts.
+      n_screen: random starts (around the prior centre) scored at once before fitting.
+      n_restarts: L-BFGS runs (one after the other), from the best-scored starts.
       n_steps: L-BFGS iterations per run.
       linesearch: "backtracking" (cheaper per step) or "zoom" (optax's default).
     """
@@ -80,9 +80,9 @@ class GPConfig:
     lengthscale_floor: float = 0.01
     lengthscale_max: float = 100.0
     signal_bounds: tuple = (0.05, 20.0)
-    n_screen: int = 32
-    n_restarts: int = 2
-    n_steps: int = 20
+    n_screen: int = 16
+    n_restarts: int = 1
+    n_steps: int = 15
     linesearch: str = "backtracking"
 
     def __post_init__(self):
@@ -224,12 +224,12 @@ def _lbfgs(f, x0, n_steps, linesearch="zoom"):
 
 
 def fit(key, data: GPData, cfg: GPConfig, warm=None):
-    """MAP hyperparameters: screen many starts, then L-BFGS from the best few at once.
+    """MAP hyperparameters: screen many starts at once, then L-BFGS from the best few.
 
     The prior centre, ``warm`` (the previous proposal's fit, when given) and
-    ``cfg.n_screen`` random draws around the prior centre are scored in one batch;
-    the ``cfg.n_restarts`` best run ``cfg.n_steps`` L-BFGS iterations (vmapped) and the
-    best result is kept.
+    ``cfg.n_screen`` random draws around the prior centre are scored in one batch
+    (vmapped); the ``cfg.n_restarts`` best run ``cfg.n_steps`` L-BFGS iterations and
+    the best result is kept.
 
     Args:
       key: PRNG key for the random starts.
@@ -247,7 +247,10 @@ def fit(key, data: GPData, cfg: GPConfig, warm=None):
     scores = jax.vmap(f)(pool)
     scores = jnp.where(jnp.isfinite(scores), scores, jnp.inf)
     _, idx = jax.lax.top_k(-scores, cfg.n_restarts)
-    raws, vals = jax.vmap(lambda x0: _lbfgs(f, x0, cfg.n_steps, cfg.linesearch))(pool[idx])
+    # lax.map, not vmap: a batched line-search while_loop runs every start to the
+    # slowest one's step count and costs several times the sum of sequential runs
+    raws, vals = jax.lax.map(lambda x0: _lbfgs(f, x0, cfg.n_steps, cfg.linesearch),
+                             pool[idx])
     vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
     best = jnp.argmin(vals)
     return constrain(raws[best], cfg), raws[best], vals[best]

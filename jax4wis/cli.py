@@ -197,6 +197,28 @@ def _build_parser():
     c.add_argument("--seed", type=int, default=0, help="seed of the random scenarios")
     _output_args(c)
 
+    r = sub.add_parser("reproduce", help="the paper's study end to end (the main job)",
+                       description="The paper's study end to end: closed-loop training data "
+                       "and LSTM training (or --pretrained), the paper scene for fws, 4wis and "
+                       "4wisd-dyc with the estimators none, ekf, lstm and oracle, the sensor-noise "
+                       "cases 1 and 2 for the EKF and the LSTM, and a Monte Carlo sweep of "
+                       "random friction scenarios per estimator with 4wisd-dyc, all in batched "
+                       "compiled runs sharded across the JAX devices. Writes results.json (every "
+                       "number, units in key names; same seed, same file), timings.json, "
+                       "trajectories.npz, figures like the paper's Figs. 8-17 and report.md, "
+                       "which sets our numbers beside the paper's.")
+    r.add_argument("--full", action="store_true",
+                   help="paper scale: 1024 training runs, 100 epochs, 1024 sweep scenarios "
+                   "(hours on a CPU)")
+    r.add_argument("--pretrained", action="store_true",
+                   help="use the shipped LSTM instead of training one")
+    r.add_argument("--sweep", type=int, default=None,
+                   help="sweep scenarios per estimator (default 256; --full 1024)")
+    r.add_argument("--seconds", type=_positive("duration"), default=10.0,
+                   help="length of every run [s] (default 10, the paper's)")
+    r.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    _output_args(r)
+    r.add_argument("--no-progress", action="store_true", help="no progress bars")
     sub.add_parser("train", add_help=False,
                    help="train the LSTM tire-force estimator (see jax4wis train --help)")
     e = sub.add_parser("evaluate", help="tire-force RMSE of the EKF and the LSTM (Table III)",
@@ -243,6 +265,30 @@ def rmse_table(results: dict, paper: dict | None = PAPER_TABLE_III) -> str:
             vals = paper[name]["rmse_fx_N"] + paper[name]["rmse_fy_N"]
             lines.append(f"{name.upper() + ' (paper)':<14}" + "".join(f"{v:9.1f}" for v in vals))
     return "\n".join(lines)
+
+
+def _cmd_reproduce(a):
+    from jax4wis import reproduce
+
+    kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed}
+    if a.sweep is not None:
+        if a.sweep < 0:
+            raise UsageError(f"--sweep must be >= 0, got {a.sweep}")
+        kw["sweep"] = a.sweep
+    cfg = reproduce.ReproduceConfig.full(**kw) if a.full else reproduce.ReproduceConfig(**kw)
+    t0 = time.perf_counter()
+    with _atomic_dir(a.out, a.overwrite) as tmp:
+        res = reproduce.run(tmp, cfg, progress=not a.no_progress,
+                            log=lambda m: print(f"reproduce: {m}", flush=True))
+    ps = res["paper_scene"]
+    parts = []
+    for est in ("ekf", "lstm", "oracle"):
+        m = ps.get(f"4wisd-dyc/{est}")
+        if m is not None:
+            parts.append(f"{est} {m['max_departure_m']:.2f} m")
+    print(f"reproduce: done in {time.perf_counter() - t0:.0f} s; 4wisd-dyc max departure "
+          f"{', '.join(parts)} (paper: ekf 1.28 m, lstm 0.32 m) -> {a.out}/report.md")
+    return 0
 
 
 def _cmd_evaluate(a):
@@ -514,7 +560,8 @@ def main(argv=None):
     try:
         a = parser.parse_args(argv)
         return {"open-loop": _cmd_open_loop, "generate": _cmd_generate,
-                "simulate": _cmd_simulate, "evaluate": _cmd_evaluate}[a.command](a)
+                "simulate": _cmd_simulate, "evaluate": _cmd_evaluate,
+                "reproduce": _cmd_reproduce}[a.command](a)
     except UsageError as e:
         msg = str(e)
         if not msg.startswith("jax4wis"):

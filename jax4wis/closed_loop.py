@@ -99,6 +99,9 @@ class Scenario:
     scene: apf.Scene      # obstacle and road geometry
     speed: jax.Array      # [m/s] initial and target speed
     noise_seed: jax.Array = struct.field(default_factory=lambda: jnp.zeros((), jnp.int32))
+    # multiplies the noise standard deviations of ``LoopConfig.noise_case``: with case 1,
+    # gains 0, 1 and sqrt(2) give cases 0, 1 and 2 in one compiled batch
+    noise_gain: jax.Array = struct.field(default_factory=lambda: jnp.ones((), jnp.float32))
 
 
 class Carry(NamedTuple):
@@ -200,28 +203,29 @@ def sideslip_step(params: VehicleParams, beta, vx, r, delta, fx, fy, dt):
     return beta, vx * jnp.tan(beta)
 
 
-def _readings(key, cfg: LoopConfig, consumer, s, out):
+def _readings(key, cfg: LoopConfig, gain, consumer, s, out):
     m = sensors.measure(s, out)
     if cfg.noise_case == 0:
         return m
-    return sensors.add_noise(key, m, sensors.noise_spec(consumer, cfg.noise_case))
+    std = jax.tree.map(lambda v: gain * v, sensors.noise_spec(consumer, cfg.noise_case))
+    return sensors.add_noise(key, m, std)
 
 
-def _estimate(params, cfg, c: Carry, s, out, key, lstm_est):
+def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
     """(fx_hat, fy_hat, beta_hat, vy_hat, ekf state, lstm carry) of the estimator."""
     dt = cfg.plant.control_dt
     if cfg.estimator == "oracle":
         beta = jnp.arctan2(s.vy, jnp.maximum(s.vx, 1.0))
         return out.fx, out.fy, beta, s.vy, c.ekf, c.lstm
     if cfg.estimator == "ekf":
-        y = ekf.measurement_vector(_readings(key, cfg, "ekf", s, out))
+        y = ekf.measurement_vector(_readings(key, cfg, gain, "ekf", s, out))
         st = ekf.step(params, cfg.ekf, c.ekf, y, jnp.concatenate([s.delta, s.torque]), dt)
         fx, fy = ekf.forces(st)
         vx_hat = jnp.maximum(st.x[0], 1.0)
         return fx, fy, jnp.arctan2(st.x[1], vx_hat), st.x[1], st, c.lstm
     if cfg.estimator == "lstm":
         from jax4wis import lstm
-        m = sensors.to_array(_readings(key, cfg, "lstm", s, out))
+        m = sensors.to_array(_readings(key, cfg, gain, "lstm", s, out))
         avail = jnp.concatenate([m, c.u_prev, c.torque_prev])
         idx = [LOOP_CHANNELS.index(ch) for ch in lstm_est.config.input_channels]
         carry, y = lstm.step(lstm_est, c.lstm, avail[jnp.asarray(idx)])
@@ -248,7 +252,7 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
     out = vehicle.outputs(params, scen.road, s, Command(zero4, zero4))
     key = jax.random.fold_in(jax.random.key(scen.noise_seed), c.k)
     fx_hat, fy_hat, beta_hat, vy_hat, est_ekf, est_lstm = _estimate(
-        params, cfg, c, s, out, key, lstm_est)
+        params, cfg, c, s, out, key, scen.noise_gain, lstm_est)
 
     mcfg = cfg.mpc_config
     phi_r, y_r, _ = apf.local_path(scen.scene, s.x, s.y, s.vx, mcfg.n_pred, dt)

@@ -179,3 +179,130 @@ def sweep(rows, out_dir):
     fig.tight_layout()
     fig.savefig(os.path.join(out_dir, "sweep.png"), dpi=110)
     plt.close(fig)
+
+
+def _g(log, dt=0.01):
+    g = {k: np.asarray(v) for k, v in log._asdict().items()}
+    g["t_s"] = np.arange(1, len(g["x"]) + 1) * dt
+    return g
+
+
+def reproduce_figures(traj, res, out_dir):
+    """The paper's Figs. 8-12, 16-17 from ``reproduce`` runs, plus sweep distributions."""
+    from jax4wis import closed_loop, metrics
+
+    plt = _plt()
+    scen = closed_loop.paper_scenario()
+    x_ref, y_ref = metrics.reference_path(scen.scene, float(scen.speed), 12.0)
+    gs = {k: _g(v) for k, v in traj.items()}
+    for est, name in (("ekf", "fig08_ekf_forces.png"), ("lstm", "fig09_lstm_forces.png")):
+        if f"4wisd-dyc/{est}" in gs:
+            forces(gs[f"4wisd-dyc/{est}"], out_dir, est, name)
+    pair = [e for e in ("ekf", "lstm") if f"4wisd-dyc/{e}" in gs]
+    if pair:
+        fig, ax = plt.subplots(1, len(pair) + 1, figsize=(5 * (len(pair) + 1), 4))
+        for i, e in enumerate(pair):
+            g = gs[f"4wisd-dyc/{e}"]
+            ax[i].plot(g["t_s"], units.to_deg(g["delta"]))
+            ax[i].set(title=f"4WISD-DYC with {e.upper()}: steer", xlabel="t [s]",
+                      ylabel="[deg]")
+            ax[i].legend(WHEELS, fontsize=8)
+            b = g["beta"]
+            ax[-1].plot(units.to_deg(b), units.to_deg(np.gradient(b, 0.01)), label=e.upper())
+        ax[-1].set(title="beta - beta-dot phase plane", xlabel="beta [deg]",
+                   ylabel="beta-dot [deg/s]")
+        ax[-1].legend(fontsize=8)
+        for a in ax:
+            a.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "fig10_steer_phase.png"), dpi=110)
+        plt.close(fig)
+        fig, ax = plt.subplots(1, len(pair), figsize=(6 * len(pair), 4), squeeze=False)
+        for i, e in enumerate(pair):
+            g = gs[f"4wisd-dyc/{e}"]
+            ax[0, i].plot(g["t_s"], g["torque"])
+            ax[0, i].set(title=f"4WISD-DYC with {e.upper()}: wheel torques", xlabel="t [s]",
+                         ylabel="[N m]")
+            ax[0, i].legend(WHEELS, fontsize=8)
+            ax[0, i].grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "fig11_torques.png"), dpi=110)
+        plt.close(fig)
+    fig, ax = plt.subplots(figsize=(11, 4))
+    scene_panel(ax, scen.scene, scen.road, x_ref, y_ref)
+    for k, g in gs.items():
+        if k.startswith("4wisd-dyc/") and "noise" not in k:
+            ax.plot(g["x"], g["y"], label=k)
+    ax.set(xlabel="X [m]", ylabel="Y [m]", title="paper scene: 4WISD-DYC by estimator",
+           xlim=(0, 230))
+    ax.legend(fontsize=7, ncol=3)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "fig12_paths.png"), dpi=110)
+    plt.close(fig)
+    nc = res.get("noise_cases", {})
+    if nc:
+        fig, ax = plt.subplots(1, 2, figsize=(12, 4))
+        chans = [f"{w}" for w in WHEELS]
+        width = 0.2
+        for j, kind in enumerate(("fx", "fy")):
+            k = 0
+            for est, cases in nc.items():
+                for case, e in cases.items():
+                    if f"relative_error_{kind}" in e:
+                        v = [e[f"relative_error_{kind}"][w] for w in WHEELS]
+                        ax[j].bar(np.arange(4) + (k - 1.5) * width, v, width,
+                                  label=f"{est.upper()} {case}")
+                    k += 1
+            ax[j].set(xticks=range(4), xticklabels=chans, ylabel="relative error (eq. 58)",
+                      title=f"{kind.upper()}: noise against noise-free")
+            ax[j].legend(fontsize=8)
+            ax[j].grid(alpha=0.3, axis="y")
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "fig16_noise_relative_error.png"), dpi=110)
+        plt.close(fig)
+        fig, ax = plt.subplots(len(nc), 1, figsize=(11, 3.6 * len(nc)), squeeze=False)
+        for i, est in enumerate(nc):
+            a = ax[i, 0]
+            scene_panel(a, scen.scene, scen.road, x_ref, y_ref)
+            for suffix, lab in (("", "no noise"), ("/noise1", "case 1"), ("/noise2", "case 2")):
+                g = gs.get(f"4wisd-dyc/{est}{suffix}")
+                if g is not None:
+                    a.plot(g["x"], g["y"], label=lab)
+            a.set(title=f"4WISD-DYC with {est.upper()}: sensor-noise cases", xlabel="X [m]",
+                  ylabel="Y [m]", xlim=(0, 230))
+            a.legend(fontsize=7, ncol=4)
+            a.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "fig17_noise_paths.png"), dpi=110)
+        plt.close(fig)
+    sw = res.get("sweep", {})
+    if sw and any(r["runs"] for r in sw.values()):
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for est, s in sw.items():
+            pts = [(r["scenario"]["mu_low"], r["metrics"]["max_departure_m"])
+                   for r in s["runs"] if r["metrics"] is not None]
+            if pts:
+                p = np.array(pts)
+                ax.scatter(p[:, 0], p[:, 1], s=10, label=est, alpha=0.7)
+        ax.set(xlabel="low-mu value", ylabel="max departure [m]", yscale="log",
+               title="sweep: 4WISD-DYC departure by estimator")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "sweep_departure.png"), dpi=110)
+        plt.close(fig)
+        fig, ax = plt.subplots(1, 2, figsize=(12, 4))
+        for j, key in enumerate(("collision_rate", "left_road_rate")):
+            for est, s in sw.items():
+                b = s["summary"]["by_mu_low"]
+                mids = [0.5 * sum(x["mu_low_range"]) for x in b if x[key] is not None]
+                vals = [x[key] for x in b if x[key] is not None]
+                ax[j].plot(mids, vals, "o-", label=est)
+            ax[j].set(xlabel="low-mu value", ylabel=key.replace("_", " "), ylim=(-0.05, 1.05),
+                      title=f"sweep: {key.replace('_', ' ')} against low mu")
+            ax[j].legend(fontsize=8)
+            ax[j].grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, "sweep_rates.png"), dpi=110)
+        plt.close(fig)

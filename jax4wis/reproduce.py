@@ -1,0 +1,413 @@
+"""``jax4wis reproduce``: the paper's study end to end, plus a Monte Carlo sweep.
+
+Steps (each a batched, compiled run):
+
+1. the LSTM: the shipped weights (``pretrained``), or closed-loop training data
+   (``loopdata``) and ``training.train`` on it;
+2. the paper's scene (DESIGN.md section 7: 80 km/h, 10 s, mu 0.85 -> 0.2 -> 0.85, obstacle
+   avoided by the APF) for every controller x estimator;
+3. the sensor-noise cases 1 and 2 (Tables V and VI) for the EKF and the LSTM, 4wisd-dyc;
+4. a sweep of random friction scenarios (low-mu 0.1-0.5, patch start and length, speed
+   60-100 km/h, obstacle distance, noise seed) per estimator, 4wisd-dyc.
+
+For each estimator, steps 2 (4wisd-dyc), 3 and 4 are one batch of one compiled program
+(noise enters through ``Scenario.noise_gain``); the batch is sharded across all JAX
+devices (``jax.sharding``), so the same command uses every GPU of a machine.
+
+Settings every run shares, and why: tuned MPC weights (the paper's Q = 1, R = 1000 in SI
+units leave the road even with true forces: ``sim/mpc_weights.py``); the DYC's friction
+bound uses the true mu (``mu_mode="oracle"``), so the estimators differ only in the forces
+and side-slip they supply; the EKF with the printed covariances.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax4wis import apf, closed_loop, dyc, metrics, mpc, units
+from jax4wis.params import WHEELS, RoadParams, VehicleParams
+
+ESTIMATORS = ("none", "ekf", "lstm", "oracle")
+#: the paper's numbers we set ours beside (Section V)
+PAPER = {
+    "table_iii_rmse_N": {
+        "ekf": {"fx": [198.7, 205.7, 182.5, 184.1], "fy": [997.8, 717.7, 728.8, 519.3]},
+        "lstm": {"fx": [128.3, 210.8, 158.9, 196.9], "fy": [295.1, 287.5, 250.5, 137.7]}},
+    "max_departure_m": {"ekf": 1.28, "lstm": 0.32},
+    "departure_ratio": {"ekf": 0.71, "lstm": 0.18},
+    "reference_peak_offset_m": 1.8,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceConfig:
+    """Attributes:
+      seconds: [s] length of every closed-loop run (paper: 10).
+      sweep: random scenarios per estimator (>= 256 for the study; tests use fewer).
+      data_scenarios, data_seconds: closed-loop training runs for the LSTM.
+      epochs: LSTM training epochs (other hyperparameters: ``training.TrainConfig``).
+      pretrained: use the shipped LSTM instead of training one.
+      controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
+        LSTM are needed for the noise cases and the report).
+      seed: root of every random draw (scenarios, noise, data, training).
+    """
+
+    seconds: float = 10.0
+    sweep: int = 256
+    data_scenarios: int = 96
+    data_seconds: float = 10.0
+    epochs: int = 15
+    pretrained: bool = False
+    controllers: tuple = closed_loop.CONTROLLERS
+    estimators: tuple = ESTIMATORS
+    seed: int = 0
+
+    def __post_init__(self):
+        if not self.seconds >= 0.05:
+            raise ValueError(f"seconds: at least 0.05, got {self.seconds}")
+        if self.sweep < 0 or self.data_scenarios < 1 or self.epochs < 1:
+            raise ValueError("sweep >= 0, data_scenarios >= 1 and epochs >= 1 required")
+        bad = [c for c in self.controllers if c not in closed_loop.CONTROLLERS]
+        bad += [e for e in self.estimators if e not in ESTIMATORS]
+        if bad or "4wisd-dyc" not in self.controllers:
+            raise ValueError(f"controllers from {closed_loop.CONTROLLERS} including 4wisd-dyc, "
+                             f"estimators from {ESTIMATORS}; got {bad or self.controllers}")
+
+    @classmethod
+    def full(cls, **kw):
+        """Paper-scale: 1024 closed-loop training runs, 100 epochs, 1024 sweep scenarios."""
+        return cls(**{"sweep": 1024, "data_scenarios": 1024, "epochs": 100, **kw})
+
+
+def _f(v):
+    return jnp.asarray(v, jnp.float32)
+
+
+def paper_scene(seed=0, noise_gain=1.0):
+    return closed_loop.paper_scenario().replace(
+        noise_seed=jnp.asarray(seed, jnp.int32), noise_gain=_f(noise_gain))
+
+
+def sweep_specs(n, seed):
+    """Per-scenario settings of the Monte Carlo sweep (host-side, seeded)."""
+    rng = np.random.default_rng([seed, 7])
+    out = []
+    for i in range(n):
+        x0 = float(rng.uniform(30.0, 70.0))
+        out.append({"mu_low": float(rng.uniform(0.1, 0.5)), "patch_x0_m": x0,
+                    "patch_x1_m": x0 + float(rng.uniform(20.0, 60.0)),
+                    "speed_kmh": float(rng.uniform(60.0, 100.0)),
+                    "obstacle_x_m": float(rng.uniform(50.0, 80.0)),
+                    "noise_seed": int(rng.integers(0, 2**31 - 1))})
+    return out
+
+
+def _scenario(sp, noise_gain=0.0):
+    return closed_loop.Scenario(
+        road=RoadParams.patch(0.85, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
+        scene=apf.Scene(obstacle_x=_f(sp["obstacle_x_m"])),
+        speed=_f(units.kmh(sp["speed_kmh"])),
+        noise_seed=jnp.asarray(sp["noise_seed"], jnp.int32), noise_gain=_f(noise_gain))
+
+
+def stack(scens):
+    return jax.tree.map(lambda *v: jnp.stack(v), *scens)
+
+
+def shard_batch(tree, n):
+    """Pad the leading axis of every leaf to a multiple of the device count and place it
+    sharded across all devices (a 1-D mesh). Returns (tree, padded size)."""
+    devs = jax.devices()
+    m = -(-n // len(devs)) * len(devs)
+    if m != n:
+        tree = jax.tree.map(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], m - n, 0)]), tree)
+    if len(devs) > 1:
+        mesh = jax.sharding.Mesh(np.array(devs), ("batch",))
+        tree = jax.device_put(tree, jax.sharding.NamedSharding(
+            mesh, jax.sharding.PartitionSpec("batch")))
+    return tree, m
+
+
+_RUNNERS = {}
+
+
+def runner(controller, estimator, n_steps, noisy):
+    """A cached jitted, vmapped closed loop: (Scenario batch, LSTM estimator or None) ->
+    Log batch (the estimator is an argument, so new weights of one shape reuse it)."""
+    cfg = closed_loop.LoopConfig(controller=controller, estimator=estimator,
+                                 noise_case=1 if noisy else 0,
+                                 dyc=dyc.DYCConfig(mu_mode="oracle"))
+    key = (cfg, n_steps)
+    if key not in _RUNNERS:
+        params = VehicleParams()
+        _RUNNERS[key] = jax.jit(jax.vmap(lambda sc, est: closed_loop.simulate(
+            params, mpc.TUNED, sc, n_steps, cfg, est)[1], in_axes=(0, None)))
+    return _RUNNERS[key]
+
+
+def run_batch(controller, estimator, scens, n_steps, noisy=False, lstm_est=None):
+    """Run a list of Scenarios as one sharded batch; returns the Log as NumPy, (B, T, ...)."""
+    batch, _ = shard_batch(stack(scens), len(scens))
+    logs = runner(controller, estimator, n_steps, noisy)(
+        batch, lstm_est if estimator == "lstm" else None)
+    return jax.tree.map(lambda v: np.asarray(v)[:len(scens)], logs)
+
+
+def _take(log, i):
+    return jax.tree.map(lambda v: v[i], log)
+
+
+def _metrics(log, scen, seconds):
+    ok = all(np.all(np.isfinite(np.asarray(v, np.float64))) for v in log)
+    if not ok:
+        return None
+    return metrics.compute(log, scen.scene, float(scen.speed), VehicleParams(), 0.01, seconds)
+
+
+def relative_error(rmse_p, rmse_n):
+    """Eq. 58: |RMSE_p - RMSE_n| / RMSE_n, per channel."""
+    return {w: abs(rmse_p[w] - rmse_n[w]) / rmse_n[w] for w in rmse_n}
+
+
+def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
+    from jax4wis import cli, loopdata, lstm, training
+
+    if cfg.pretrained:
+        est, _ = lstm.load(cli.DEFAULT_LSTM)
+        return est, {"source": "shipped", "path": cli.DEFAULT_LSTM}
+    data = os.path.join(out_dir, "lstm-data")
+    os.makedirs(data, exist_ok=True)
+    if not os.path.isfile(os.path.join(data, "metadata.json")):
+        for f in os.listdir(data):
+            os.remove(os.path.join(data, f))
+        log(f"closed-loop training data: {cfg.data_scenarios} runs x {cfg.data_seconds:g} s")
+        loopdata.generate(data, cfg.data_scenarios, cfg.data_seconds, cfg.seed,
+                          controllers=("4wisd-dyc",), chunk=min(64, cfg.data_scenarios),
+                          progress=progress)
+    tcfg = training.TrainConfig(max_epochs=cfg.epochs, seed=cfg.seed)
+    log(f"training the LSTM: {cfg.epochs} epochs")
+    run = os.path.join(out_dir, "lstm-run")
+    summary = training.train(data, run, tcfg, resume=True, progress=progress)
+    est, _ = lstm.load(os.path.join(run, "best"))
+    return est, {"source": "trained", "path": run, "train_config": tcfg.to_json(),
+                 "best_val_rmse_N": summary["best_val_rmse_N"],
+                 "best_iteration": summary["best_iteration"]}
+
+
+def run(out_dir, cfg: ReproduceConfig = ReproduceConfig(), progress=True, log=print):
+    """The whole study into ``out_dir`` (created). Returns the results dict."""
+    from jax4wis import plots
+
+    os.makedirs(out_dir, exist_ok=True)
+    t_start = time.perf_counter()
+    timings = {}
+    n = int(round(cfg.seconds / 0.01))
+    lstm_est, lstm_info = (None, None)
+    if "lstm" in cfg.estimators:
+        t0 = time.perf_counter()
+        lstm_est, lstm_info = _lstm(cfg, out_dir, progress, log)
+        timings["lstm_s"] = time.perf_counter() - t0
+    specs = sweep_specs(cfg.sweep, cfg.seed)
+    paper = {}        # (controller, estimator) -> metrics
+    traj = {}         # name -> Log of one run, for figures and re-derivation
+    noise = {}        # estimator -> {case: metrics}
+    sweep = {}        # estimator -> [metrics]
+    for est in cfg.estimators:
+        for ctrl in cfg.controllers:
+            t0 = time.perf_counter()
+            if ctrl != "4wisd-dyc":
+                lg = run_batch(ctrl, est, [paper_scene(cfg.seed, 0.0)], n, False, lstm_est)
+                g = _take(lg, 0)
+                paper[ctrl, est] = _metrics(g, closed_loop.paper_scenario(), cfg.seconds)
+                traj[f"{ctrl}/{est}"] = g
+            else:
+                noisy = est in ("ekf", "lstm")
+                gains = [0.0, 1.0, float(np.sqrt(2.0))] if noisy else [0.0]
+                scens = [paper_scene(cfg.seed, gn) for gn in gains]
+                scens += [_scenario(sp, 1.0 if noisy else 0.0) for sp in specs]
+                lg = run_batch(ctrl, est, scens, n, noisy, lstm_est)
+                g = _take(lg, 0)
+                paper[ctrl, est] = _metrics(g, closed_loop.paper_scenario(), cfg.seconds)
+                traj[f"{ctrl}/{est}"] = g
+                if noisy:
+                    noise[est] = {}
+                    for case in (1, 2):
+                        gc = _take(lg, case)
+                        traj[f"{ctrl}/{est}/noise{case}"] = gc
+                        noise[est][case] = _metrics(gc, closed_loop.paper_scenario(),
+                                                    cfg.seconds)
+                k0 = len(gains)
+                sweep[est] = [_metrics(_take(lg, k0 + i), scens[k0 + i], cfg.seconds)
+                              for i in range(len(specs))]
+            timings[f"{ctrl}/{est}_s"] = time.perf_counter() - t0
+            log(f"  {ctrl:9s} {est:6s} {timings[f'{ctrl}/{est}_s']:6.1f} s")
+    results = _results(cfg, paper, noise, sweep, specs, lstm_info)
+    # files: results.json (deterministic), timings.json, trajectories.npz, figures, report.md
+    with open(os.path.join(out_dir, "results.json"), "w") as f:
+        json.dump(results, f, indent=1, sort_keys=True)
+    np.savez_compressed(os.path.join(out_dir, "trajectories.npz"), **{
+        f"{name}:{field}": np.asarray(v) for name, g in traj.items()
+        for field, v in g._asdict().items()})
+    plots.reproduce_figures(traj, results, out_dir)
+    with open(os.path.join(out_dir, "report.md"), "w") as f:
+        f.write(report(results))
+    timings["total_s"] = time.perf_counter() - t_start
+    with open(os.path.join(out_dir, "timings.json"), "w") as f:
+        json.dump({k: round(v, 2) for k, v in timings.items()}, f, indent=1)
+    return results
+
+
+def _summary(ms, specs):
+    ok = [m for m in ms if m is not None]
+    bins = [(0.1, 0.2), (0.2, 0.3), (0.3, 0.4), (0.4, 0.5)]
+    by_mu = []
+    for lo, hi in bins:
+        sel = [m for m, sp in zip(ms, specs) if m is not None and lo <= sp["mu_low"] < hi]
+        by_mu.append({"mu_low_range": [lo, hi], "runs": len(sel),
+                      "collision_rate": float(np.mean([m["collision"] for m in sel])) if sel else None,
+                      "left_road_rate": float(np.mean([m["left_road"] for m in sel])) if sel else None,
+                      "median_max_departure_m": float(np.median([m["max_departure_m"] for m in sel]))
+                      if sel else None})
+    return {"runs": len(ms), "nonfinite_runs": len(ms) - len(ok),
+            "collision_rate": float(np.mean([m["collision"] for m in ok])) if ok else None,
+            "left_road_rate": float(np.mean([m["left_road"] for m in ok])) if ok else None,
+            "median_max_departure_m": float(np.median([m["max_departure_m"] for m in ok]))
+            if ok else None,
+            "p90_max_departure_m": float(np.percentile([m["max_departure_m"] for m in ok], 90))
+            if ok else None,
+            "by_mu_low": by_mu}
+
+
+def _results(cfg, paper, noise, sweep, specs, lstm_info):
+    res = {"config": {**dataclasses.asdict(cfg), "mpc_weights": "tuned (Q 50, R 1)",
+                      "dyc_mu_mode": "oracle", "ekf_covariance": "paper",
+                      "devices": len(jax.devices())},
+           "lstm": lstm_info,
+           "paper_scene": {f"{c}/{e}": m for (c, e), m in paper.items()},
+           "noise_cases": {}, "sweep": {}, "paper": PAPER}
+    for est, cases in noise.items():
+        base = paper["4wisd-dyc", est]
+        entry = {}
+        for case, m in cases.items():
+            e = {"metrics": m}
+            if m is not None and base is not None:
+                e["relative_error_fx"] = relative_error(m["rmse_fx_N"], base["rmse_fx_N"])
+                e["relative_error_fy"] = relative_error(m["rmse_fy_N"], base["rmse_fy_N"])
+            entry[f"case{case}"] = e
+        res["noise_cases"][est] = entry
+    for est, ms in sweep.items():
+        res["sweep"][est] = {"summary": _summary(ms, specs),
+                             "runs": [{"scenario": sp, "metrics": m} for sp, m in zip(specs, ms)]}
+    return res
+
+
+def _fmt(v, nd=2):
+    return "n/a" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+
+def report(res) -> str:
+    """report.md: our numbers beside the paper's, and where we agree and where not."""
+    P = res["paper"]
+    ps = res["paper_scene"]
+    lines = ["# jax4wis reproduce: report", "",
+             "Paper: Lim et al., path tracking with 4WIS MPC + DYC and LSTM/EKF tire-force "
+             "estimators on a mu 0.85 -> 0.2 -> 0.85 road (CarSim). Ours: our own truth plant "
+             "(jax4wis/vehicle.py), the settings in results.json `config`. Our numbers will "
+             "not equal the paper's; they are what we measured.", ""]
+    # Table III
+    lines += ["## Tire-force RMSE, paper scene, 4WISD-DYC (Table III)", "",
+              "| estimator | " + " | ".join(f"Fx {w}" for w in WHEELS) + " | "
+              + " | ".join(f"Fy {w}" for w in WHEELS) + " |",
+              "| --- |" + " ---: |" * 8]
+    for est in ("ekf", "lstm", "none", "oracle"):
+        m = ps.get(f"4wisd-dyc/{est}")
+        if m is not None:
+            vals = [m["rmse_fx_N"][w] for w in WHEELS] + [m["rmse_fy_N"][w] for w in WHEELS]
+            lines.append(f"| {est} (ours) | " + " | ".join(f"{v:.0f}" for v in vals) + " |")
+        elif f"4wisd-dyc/{est}" in ps:
+            lines.append(f"| {est} (ours) | non-finite run |" + " |" * 7)
+    for est in ("ekf", "lstm"):
+        t = P["table_iii_rmse_N"][est]
+        lines.append(f"| {est} (paper) | " + " | ".join(f"{v:.1f}" for v in t["fx"] + t["fy"])
+                     + " |")
+    me, ml = ps.get("4wisd-dyc/ekf"), ps.get("4wisd-dyc/lstm")
+    if me and ml:
+        wins = sum(ml[k][w] < me[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
+        lines += ["", f"LSTM below EKF in {wins} of 8 channels (paper: 6 of 8, all but Fx FR "
+                  "and Fx RR)."]
+    # departures
+    lines += ["", "## Path tracking, paper scene", "",
+              "| controller / estimator | max departure [m] | ratio to reference peak | "
+              "min clearance [m] | collision | left road | phase area [rad^2/s] | "
+              "QP not converged |", "| --- | ---: | ---: | ---: | --- | --- | ---: | ---: |"]
+    for k, m in ps.items():
+        if m is None:
+            lines.append(f"| {k} | non-finite | | | | | | |")
+            continue
+        lines.append(f"| {k} | {m['max_departure_m']:.2f} | {m['departure_ratio']:.2f} | "
+                     f"{m['min_obstacle_clearance_m']:.2f} | {m['collision']} | "
+                     f"{m['left_road']} | {m['phase_area_rad2_s']:.4f} | "
+                     f"{m['qp_not_converged_steps']} |")
+    lines += [f"| paper 4WISD-DYC / EKF | {P['max_departure_m']['ekf']} | "
+              f"{P['departure_ratio']['ekf']} | | | | | |",
+              f"| paper 4WISD-DYC / LSTM | {P['max_departure_m']['lstm']} | "
+              f"{P['departure_ratio']['lstm']} | | | | | |"]
+    if me and ml:
+        agree = ml["max_departure_m"] < me["max_departure_m"]
+        lines += ["", ("We agree with Section V-B that 4WISD-DYC tracks better with the LSTM "
+                       f"than with the EKF ({ml['max_departure_m']:.2f} m against "
+                       f"{me['max_departure_m']:.2f} m; paper 0.32 and 1.28 m).") if agree else
+                  ("We do not agree with Section V-B here: with the LSTM 4WISD-DYC departs "
+                   f"{ml['max_departure_m']:.2f} m, with the EKF {me['max_departure_m']:.2f} m "
+                   "(paper 0.32 and 1.28 m).")]
+        if me["left_road"] or me["collision"]:
+            lines.append("With the EKF our car leaves the road or hits the obstacle, which the "
+                         "paper's does not: the EKF's linear-tire lateral forces, fed to the "
+                         "DYC's lateral-moment term, are far off once slip angles grow.")
+    # noise
+    lines += ["", "## Sensor noise (Tables V, VI; eq. 58 relative error to the noise-free run)",
+              "", "| estimator | case | max departure [m] | mean rel. error Fx | "
+              "mean rel. error Fy |", "| --- | --- | ---: | ---: | ---: |"]
+    for est, cases in res["noise_cases"].items():
+        for case, e in cases.items():
+            m = e["metrics"]
+            if m is None:
+                lines.append(f"| {est} | {case} | non-finite | | |")
+                continue
+            rx = np.mean(list(e["relative_error_fx"].values())) if "relative_error_fx" in e else None
+            ry = np.mean(list(e["relative_error_fy"].values())) if "relative_error_fy" in e else None
+            lines.append(f"| {est} | {case} | {m['max_departure_m']:.2f} | {_fmt(rx, 3)} | "
+                         f"{_fmt(ry, 3)} |")
+    nc = res["noise_cases"]
+    if "ekf" in nc and "lstm" in nc:
+        try:
+            re_l = np.mean(list(nc["lstm"]["case2"]["relative_error_fy"].values()))
+            re_e = np.mean(list(nc["ekf"]["case2"]["relative_error_fy"].values()))
+            lines += ["", ("As in the paper (Fig. 16), the LSTM is more sensitive to noise "
+                           "than the EKF" if re_l > re_e else
+                           "Unlike the paper (Fig. 16), the LSTM is not more sensitive to noise "
+                           "than the EKF") + f" (case 2, mean Fy relative error {re_l:.3f} "
+                      f"against {re_e:.3f})."]
+        except KeyError:
+            pass
+    # sweep
+    lines += ["", "## Monte Carlo sweep, 4WISD-DYC (low-mu 0.1-0.5, case-1 noise for EKF "
+              "and LSTM)", "", "| estimator | runs | non-finite | collision rate | "
+              "left-road rate | median max departure [m] | 90th percentile [m] |",
+              "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for est, sw in res["sweep"].items():
+        s = sw["summary"]
+        lines.append(f"| {est} | {s['runs']} | {s['nonfinite_runs']} | "
+                     f"{_fmt(s['collision_rate'])} | {_fmt(s['left_road_rate'])} | "
+                     f"{_fmt(s['median_max_departure_m'])} | {_fmt(s['p90_max_departure_m'])} |")
+    lines += ["", "Figures: fig08_ekf_forces.png, fig09_lstm_forces.png, fig10_steer_phase.png, "
+              "fig11_torques.png, fig12_paths.png, fig16_noise_relative_error.png, "
+              "fig17_noise_paths.png, sweep_departure.png, sweep_rates.png.", ""]
+    return "\n".join(lines)

@@ -19,13 +19,18 @@ Glorot-uniform input weights, orthogonal recurrent weights, forget-gate bias 1, 
 biases 0; the head is a Flax ``Dense`` (LeCun-normal kernel, zero bias).
 
 Two implementations of one layer's sequence function, with identical values:
-``lstm_sequence`` (a ``jax.custom_vjp``: the forward scan saves cell states and gate
-activations; the backward scan carries only (dh, dc), and the weight gradients are formed
-after it as one matmul over all time steps and batch rows) is what training uses;
+``lstm_sequence`` (a ``jax.custom_vjp``) is what training uses: its forward keeps only the
+layer output and the carry at the start of each chunk of ``_CHUNK`` steps, and its backward
+recomputes one chunk at a time (residuals in buffers of one chunk, reused), runs a reverse
+scan that carries only (dh, dc), and forms each chunk's weight gradient as one matmul.
 ``lstm_sequence_reference`` is a plain ``lax.scan`` of :func:`lstm_cell`, differentiated by
 JAX, kept as the reference the tests compare against (and the forward path of inference).
-On this shared 2-core CPU the two, and Flax's ``OptimizedLSTMCell``, train within
-measurement noise of each other; single-thread PyTorch was faster (``bench/lstm.py``).
+On this shared 2-core CPU a training step's cost was dominated by writing fresh memory
+(page faults on XLA's ~135 MB temporary buffer, mostly per-step residuals); the chunked
+recompute cuts that to ~17 MB, and loss + gradient on one XLA thread from 156 to 113 ms
+(hidden 64, 2 layers, batch 32, 500 steps, interleaved runs). Single-thread PyTorch was
+still faster in ``bench/lstm.py``. Tried and dropped (no gain here): a wavefront scan of
+both layers, scan unrolling, dx inside the reverse scan.
 
 In the closed loop the estimator runs one step per control period (:func:`step`), the carry
 kept in the loop state; the loop's rate must equal ``LSTMConfig.rate_hz``.
@@ -147,29 +152,33 @@ def lstm_sequence_reference(wi, wh, b, carry, xs):
     return jax.lax.scan(lambda cr, x: lstm_cell(wi, wh, b, cr, x), carry, xs)
 
 
-_UNROLL = 2  # scan steps per loop iteration in the training path (1 vs 2: within noise)
+_CHUNK = 25  # [steps] backward recompute chunk (see lstm_sequence)
+_UNROLL = 1  # scan steps per loop iteration in the backward's scans (2: same; 5: slower)
 
 
-def _forward(wi, wh, b, carry, xs):
-    """Forward scan that also stacks the residuals the backward pass needs: c_t and the
-    gate activations (i, f, o) and g, as separate arrays (a packed row costs a copy)."""
-    hid = wh.shape[0]
-    xp = xs @ wi + b  # input projection of all steps at once (one matmul)
+def _acts(z, hid):
+    """(..., 4H) pre-activations -> [sigmoid(i f o), tanh(g)] in one (..., 4H) array."""
+    return jnp.concatenate([jax.nn.sigmoid(z[..., :3 * hid]), jnp.tanh(z[..., 3 * hid:])], -1)
 
-    def body(cr, xpt):
-        h, c = cr
-        s, g = _split_act(xpt + h @ wh, hid)
-        c = s[..., hid:2 * hid] * c + s[..., :hid] * g
-        h = s[..., 2 * hid:] * jnp.tanh(c)
-        return (h, c), (h, c, s, g)
 
-    carry_t, res = jax.lax.scan(body, carry, xs=xp, unroll=_UNROLL)
-    return (carry_t, res[0]), res
+def _chunks(t):
+    """A sequence of t steps as r leading steps and then n chunks of c steps (t = r + n c)."""
+    c = min(_CHUNK, t)
+    return t % c, t // c, c
 
 
 @jax.custom_vjp
 def lstm_sequence(wi, wh, b, carry, xs):
     """Same values as :func:`lstm_sequence_reference`, with a hand-written backward pass.
+
+    Under differentiation the forward is the plain scan, which keeps only the layer output
+    hs and the carry at the start of each chunk of ``_CHUNK`` steps. The backward pass
+    walks the chunks in reverse; for each it recomputes the chunk's forward (saving the
+    rows [x_t, h_{t-1}], c_{t-1} and the gate activations), runs the reverse scan that
+    carries only (dh, dc), and adds the chunk's weight gradient as one matmul over its
+    steps and batch rows. All per-step residuals then live in buffers of one chunk that
+    every chunk reuses: on this CPU writing fresh memory (page faults) costs more than the
+    recomputed forward.
 
     Args:
       wi: (n_in, 4H) input weights; wh: (H, 4H) recurrent weights; b: (4H,) bias
@@ -183,43 +192,83 @@ def lstm_sequence(wi, wh, b, carry, xs):
 
 
 def _fwd(wi, wh, b, carry, xs):
-    out, res = _forward(wi, wh, b, carry, xs)
-    return out, (wi, wh, carry, xs, res)
+    r, n, c = _chunks(xs.shape[0])
+    carry_r, hs_r = lstm_sequence_reference(wi, wh, b, carry, xs[:r])
+
+    def chunk(cr, xc):
+        cr_next, hc = lstm_sequence_reference(wi, wh, b, cr, xc)
+        return cr_next, (cr, hc)
+
+    carry_t, (starts, hs_c) = jax.lax.scan(chunk, carry_r,
+                                           xs[r:].reshape((n, c) + xs.shape[1:]))
+    hs = jnp.concatenate([hs_r, hs_c.reshape((n * c,) + hs_c.shape[2:])], 0)
+    return (carry_t, hs), (wi, wh, b, carry, carry_r, starts, xs)
+
+
+def _chunk_bwd(w, b, wh_t, start, xc, dhc, dcarry):
+    """Backward of one chunk from its start carry: recompute, reverse scan, weight grads.
+
+        dh   = dh_out_t + dh_next               dc = dc_next + dh * o (1 - tanh(c_t)^2)
+        dz_t = [dc g i(1-i), dc c_{t-1} f(1-f), dh tanh(c_t) o(1-o), dc i(1-g^2)]
+        dh_prev = dz_t Wh^T                      dc_prev = dc * f
+    """
+    hid = w.shape[1] // 4
+
+    def fbody(cr, x):
+        h, c = cr
+        row = jnp.concatenate([x, h], -1)
+        a = _acts(row @ w + b, hid)
+        cn = a[..., hid:2 * hid] * c + a[..., :hid] * a[..., 3 * hid:]
+        return (a[..., 2 * hid:3 * hid] * jnp.tanh(cn), cn), (row, c, a)
+
+    _, (rows, cps, acts) = jax.lax.scan(fbody, start, xc, unroll=_UNROLL)
+
+    # every factor that does not depend on (dh, dc): vectorised over the chunk's steps
+    i, f, o, g = (acts[..., k * hid:(k + 1) * hid] for k in range(4))
+    tc = jnp.tanh(f * cps + i * g)
+    a_c = o * (1.0 - tc * tc)
+    p = jnp.concatenate([g * i * (1.0 - i), cps * f * (1.0 - f), tc * o * (1.0 - o),
+                         i * (1.0 - g * g)], -1)
+
+    def bbody(cr, inp):
+        dh_next, dc_next = cr
+        dho, a_t, f_t, p_t = inp
+        dh = dho + dh_next
+        dc = dc_next + dh * a_t
+        dz = jnp.concatenate([dc, dc, dh, dc], -1) * p_t
+        return (dz @ wh_t, dc * f_t), dz
+
+    dcarry, dz = jax.lax.scan(bbody, dcarry, (dhc, a_c, f, p), reverse=True,
+                              unroll=_UNROLL)
+    dz2 = dz.reshape(-1, 4 * hid)
+    d_w = rows.reshape(-1, w.shape[0]).T @ dz2       # [dWi; dWh] of the chunk: one matmul
+    n_in = w.shape[0] - hid
+    return dcarry, d_w, dz2.sum(0), dz @ w[:n_in].T
 
 
 def _bwd(res, cts):
-    """Reverse scan carrying only (dh, dc); every factor that does not depend on them is
-    computed before the scan, vectorised over all steps, and packed into one row per step:
-
-        dh   = dh_out_t + dh_next               dc = dc_next + dh * o (1 - tanh(c_t)^2)
-        dz_t = [dc, dc, dh, dc] * [g i(1-i), c_{t-1} f(1-f), tanh(c_t) o(1-o), i(1-g^2)]
-        dh_prev = dz_t Wh^T                      dc_prev = dc * f
-
-    then dWi, dWh (one matmul over all T*B rows of [x_t, h_{t-1}]), db and dxs."""
-    wi, wh, (h0, c0), xs, (hs, cs, s, g) = res
-    (dh_t, dc_t), dhs = cts
-    hid = wh.shape[0]
-    i, f, o = s[..., :hid], s[..., hid:2 * hid], s[..., 2 * hid:]
-    tc = jnp.tanh(cs)
-    c_prev = jnp.concatenate([c0[None], cs[:-1]], 0)
-    packed = jnp.concatenate([dhs, o * (1.0 - tc * tc), f, g * i * (1.0 - i),
-                              c_prev * f * (1.0 - f), tc * o * (1.0 - o), i * (1.0 - g * g)], -1)
+    wi, wh, b, carry0, carry_r, starts, xs = res
+    dcarry, dhs = cts
+    r, n, c = _chunks(xs.shape[0])
+    w = jnp.concatenate([wi, wh], 0)
     wh_t = wh.T
 
-    def body(cr, p):
-        dh_next, dc_next = cr
-        dh = p[..., :hid] + dh_next
-        dc = dc_next + dh * p[..., hid:2 * hid]
-        dz = jnp.concatenate([dc, dc, dh, dc], -1) * p[..., 3 * hid:]
-        return (dz @ wh_t, dc * p[..., 2 * hid:3 * hid]), dz
+    def chunk(acc, inp):
+        dcr, d_w, d_b = acc
+        start, xc, dhc = inp
+        dcr, dw_c, db_c, dxc = _chunk_bwd(w, b, wh_t, start, xc, dhc, dcr)
+        return (dcr, d_w + dw_c, d_b + db_c), dxc
 
-    (dh0, dc0), dz = jax.lax.scan(body, (dh_t, dc_t), packed, reverse=True,
-                                  unroll=_UNROLL)
-    n_in = xs.shape[-1]
-    dz2 = dz.reshape(-1, 4 * hid)
-    rows = jnp.concatenate([xs, jnp.concatenate([h0[None], hs[:-1]], 0)], -1)
-    d_w = rows.reshape(-1, n_in + hid).T @ dz2   # [dWi; dWh]: all steps in one matmul
-    return d_w[:n_in], d_w[n_in:], dz2.sum(0), (dh0, dc0), dz @ wi.T
+    acc = (dcarry, jnp.zeros_like(w), jnp.zeros_like(b))
+    split = lambda a: a[r:].reshape((n, c) + a.shape[1:])  # noqa: E731
+    (dcarry, d_w, d_b), dxs_c = jax.lax.scan(chunk, acc, (starts, split(xs), split(dhs)),
+                                             reverse=True)
+    dxs_c = dxs_c.reshape((n * c,) + dxs_c.shape[2:])
+    if r:
+        dcarry, dw_r, db_r, dxs_r = _chunk_bwd(w, b, wh_t, carry0, xs[:r], dhs[:r], dcarry)
+        d_w, d_b, dxs_c = d_w + dw_r, d_b + db_r, jnp.concatenate([dxs_r, dxs_c], 0)
+    n_in = wi.shape[0]
+    return d_w[:n_in], d_w[n_in:], d_b, dcarry, dxs_c
 
 
 lstm_sequence.defvjp(_fwd, _bwd)

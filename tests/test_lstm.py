@@ -103,7 +103,12 @@ def test_wrong_channel_count_refused():
         predict(est, jnp.zeros((T, 6)))
 
 
-def test_custom_vjp_equals_autodiff_float64():
+@pytest.mark.parametrize("t, chunk", [(T, None), (T, 7), (28, 7), (1, 7), (T, 1)])
+def test_custom_vjp_equals_autodiff_float64(t, chunk, monkeypatch):
+    """Whole sequence in one chunk, chunks with a remainder, chunks only, one step, and
+    one-step chunks: the chunked recompute gives the reference gradient."""
+    if chunk is not None:
+        monkeypatch.setattr(lstm, "_CHUNK", chunk)
     with jax.enable_x64(True):
         rng = np.random.default_rng(0)
         n_in = 5
@@ -111,7 +116,7 @@ def test_custom_vjp_equals_autodiff_float64():
         wh = jnp.asarray(rng.normal(size=(HID, 4 * HID)) * 0.5)
         b = jnp.asarray(rng.normal(size=4 * HID) * 0.5)
         carry = (jnp.asarray(rng.normal(size=(B, HID))), jnp.asarray(rng.normal(size=(B, HID))))
-        xs = jnp.asarray(rng.normal(size=(T, B, n_in)))
+        xs = jnp.asarray(rng.normal(size=(t, B, n_in)))
         args = (wi, wh, b, carry, xs)
         out_c, vjp_c = jax.vjp(lstm.lstm_sequence, *args)
         out_r, vjp_r = jax.vjp(lstm.lstm_sequence_reference, *args)

@@ -219,6 +219,21 @@ def _build_parser():
     r.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     _output_args(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    t = sub.add_parser("tune", help="GP-EI Bayesian optimisation of the LSTM's hyperparameters",
+                       description="Tune the LSTM's eight training hyperparameters (Table II) "
+                       "by GP-EI Bayesian optimisation; each trial trains on --data and scores "
+                       "the best validation RMSE [N]. --space paper uses Table II's ranges "
+                       "(hours per trial on a CPU), --space quick CPU-sized ones. Writes "
+                       "trials.jsonl (every trial, before the next starts), trials/NNN/, "
+                       "best_config.json, best/ and bo_progress.png (like the paper's Fig. 7). "
+                       "The same command again resumes; a failed trial is recorded with its "
+                       "reason and the search goes on.")
+    t.add_argument("--data", required=True, metavar="DIR", help="training data set folder")
+    t.add_argument("--out", required=True, metavar="RUN", help="run folder (created or resumed)")
+    t.add_argument("--trials", type=_count, required=True, help="total number of trials")
+    t.add_argument("--space", choices=("quick", "paper"), default="quick")
+    t.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar")
     sub.add_parser("train", add_help=False,
                    help="train the LSTM tire-force estimator (see jax4wis train --help)")
     e = sub.add_parser("evaluate", help="tire-force RMSE of the EKF and the LSTM (Table III)",
@@ -265,6 +280,20 @@ def rmse_table(results: dict, paper: dict | None = PAPER_TABLE_III) -> str:
             vals = paper[name]["rmse_fx_N"] + paper[name]["rmse_fy_N"]
             lines.append(f"{name.upper() + ' (paper)':<14}" + "".join(f"{v:9.1f}" for v in vals))
     return "\n".join(lines)
+
+
+def _cmd_tune(a):
+    from jax4wis import tune
+
+    if not os.path.isfile(os.path.join(a.data, "metadata.json")):
+        raise UsageError(f"--data {a.data}: no metadata.json (not a `jax4wis generate` folder)")
+    s = tune.tune(a.data, a.out, a.trials, space=a.space, seed=a.seed,
+                  progress=not a.no_progress)
+    best = s.get("best_value_val_rmse_N")
+    print(f"tune: {s['trials']} trials ({s['failed']} failed); best validation RMSE "
+          f"{'n/a' if best is None else f'{best:.1f} N'} with {s.get('best_params')} -> "
+          f"{a.out}/best_config.json")
+    return 0
 
 
 def _cmd_reproduce(a):
@@ -561,7 +590,7 @@ def main(argv=None):
         a = parser.parse_args(argv)
         return {"open-loop": _cmd_open_loop, "generate": _cmd_generate,
                 "simulate": _cmd_simulate, "evaluate": _cmd_evaluate,
-                "reproduce": _cmd_reproduce}[a.command](a)
+                "reproduce": _cmd_reproduce, "tune": _cmd_tune}[a.command](a)
     except UsageError as e:
         msg = str(e)
         if not msg.startswith("jax4wis"):

@@ -234,3 +234,35 @@ def test_script_trains(data, tmp_path, capsys):
     assert summary["finished"] and summary["iterations"] == 10
     assert set(summary["val_rmse_fy_N"]) == {"FL", "FR", "RL", "RR"}
     assert os.path.isfile(os.path.join(out, "eval_val.json"))
+
+
+def test_tune_runs_trials_records_failures_and_resumes(data, tmp_path):
+    """GP-EI tuning over two hyperparameters with ``jax4wis.tune``: a mini-batch larger
+    than the training windows (40) fails with its reason and the search goes on; the best
+    trial's weights and config are kept; running again with the same budget is a no-op."""
+    from jax4wis import bayesopt as bo
+    from jax4wis import tune
+
+    space = bo.Space((bo.Real("initial_learning_rate", 0.003, 0.03, log=True),
+                      bo.Integer("mini_batch_size", 4, 64)))
+    base = dataclasses.replace(CFG, max_epochs=1)
+    out = str(tmp_path / "tune")
+    s = tune.tune(data, out, 4, space=space, seed=2, progress=False, base=base)
+    assert s["trials"] == 4
+    trials = bo.load_log(os.path.join(out, "trials.jsonl"))[1]
+    for t in trials:
+        assert isinstance(t.params["mini_batch_size"], int)
+        assert (t.status == "failed") == (t.params["mini_batch_size"] > 40), t
+        if t.status == "failed":
+            assert "mini-batch" in t.reason or "windows" in t.reason, t.reason
+    ok = [t for t in trials if t.status == "ok"]
+    assert s["failed"] >= 1 and len(s["failures"]) == s["failed"]  # seed 2 draws a 48
+    assert ok and s["best_value_val_rmse_N"] == min(t.value for t in ok)
+    best = json.load(open(os.path.join(out, "best_config.json")))
+    assert best["train_config"]["mini_batch_size"] == s["best_params"]["mini_batch_size"]
+    assert os.path.isfile(os.path.join(out, "bo_progress.png"))
+    lstm.load(os.path.join(out, "best"))
+    again = tune.tune(data, out, 4, space=space, seed=2, progress=False, base=base)
+    assert again == s
+    with pytest.raises(ValueError, match="space"):
+        tune.tune(data, out, 1, space="huge")

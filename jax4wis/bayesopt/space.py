@@ -216,7 +216,8 @@ def paper_lstm_space() -> Space:
 
     max_epochs [-], validation_frequency [iterations], gradient_threshold [-] (gradient
     clipping norm), initial_learning_rate [-] (log), drop_period [epochs], drop_factor
-    [-], mini_batch_size [sequences], sequence_length [samples at 100 Hz].
+    [-], mini_batch_size [sequences], sequence_length [samples at the paper's 1 kHz; ``tune``
+    converts it to the data's rate, the same duration].
     """
     return Space((
         Integer("max_epochs", 500, 700),

@@ -57,6 +57,10 @@ class LoopConfig:
       estimator: where the controllers' tire forces come from (``ESTIMATORS``).
       noise_case: sensor-noise case 0 (none), 1 or 2 of Tables V (EKF) and VI (LSTM).
       ekf: EKF settings (``estimator="ekf"``).
+      stop_off_road: freeze a run once the car's reference point is beyond a road edge
+        (its outcome, ``left_road``, is then decided): the plant state is held and the
+        MPC does no more QP iterations, so a lost car stops holding a batch's vmapped
+        QP loop. Departures are then measured up to that moment.
       plant: plant step and substeps (control period = plant.dt * plant.n_sub).
       mpc, dyc: controller settings.
       speed_kp: [1/s], speed_ki: [1/s^2] PI gains on the speed error (as accelerations).
@@ -73,6 +77,7 @@ class LoopConfig:
     integ_max: float = 5.0
     noise_case: int = 0
     ekf: ekf.EKFConfig = ekf.EKFConfig()
+    stop_off_road: bool = False
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -115,6 +120,7 @@ class Carry(NamedTuple):
     k: jax.Array          # control-step counter (keys the sensor noise)
     ekf: object           # ekf.State for ``estimator="ekf"``, else ()
     lstm: object          # the LSTM carry for ``estimator="lstm"``, else ()
+    off_road: jax.Array   # bool, the run was frozen (``LoopConfig.stop_off_road``)
 
 
 class Log(NamedTuple):
@@ -143,6 +149,7 @@ class Log(NamedTuple):
     fy_hat: jax.Array
     mu: jax.Array         # (4,) friction under the tires
     meas_skipped: jax.Array  # EKF steps so far with a non-finite measurement skipped
+    off_road: jax.Array   # bool, frozen off the road (``LoopConfig.stop_off_road``)
 
 
 def paper_scenario(speed=80.0 / 3.6, mu_low=0.2, patch=(45.0, 85.0), obstacle_x=60.0):
@@ -189,7 +196,8 @@ def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig, lstm_est=None) 
         est_lstm = lstm.init_carry(lstm_est)
     return Carry(plant=s0, u_prev=jnp.zeros(4, s0.vx.dtype), warm=warm, r_t=z, integ=z,
                  beta_hat=z, torque_prev=jnp.zeros(4, s0.vx.dtype),
-                 k=jnp.zeros((), jnp.int32), ekf=est_ekf, lstm=est_lstm)
+                 k=jnp.zeros((), jnp.int32), ekf=est_ekf, lstm=est_lstm,
+                 off_road=jnp.zeros((), bool))
 
 
 def sideslip_step(params: VehicleParams, beta, vx, r, delta, fx, fy, dt):
@@ -258,7 +266,9 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
     phi_r, y_r, _ = apf.local_path(scen.scene, s.x, s.y, s.vx, mcfg.n_pred, dt)
     ref = jnp.stack([phi_r, y_r], axis=1).reshape(-1)
     x0 = jnp.stack([s.vx, vy_hat, s.r, s.psi, s.y])
-    u, res, soft_active = mpc.step(mcfg, weights, params, x0, c.u_prev, fx_hat, ref, c.warm)
+    active = ~c.off_road if cfg.stop_off_road else None
+    u, res, soft_active = mpc.step(mcfg, weights, params, x0, c.u_prev, fx_hat, ref, c.warm,
+                                   active)
 
     if cfg.controller == "4wisd-dyc":
         mu_true = jnp.mean(out.mu)
@@ -280,15 +290,22 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
                       params.torque_max)
 
     s_next = rollout.control_step(params, scen.road, s, Command(u, torque), cfg.plant)
+    off_road = c.off_road
+    if cfg.stop_off_road:
+        s_next = jax.tree.map(lambda a, b: jnp.where(c.off_road, a, b), s, s_next)
+        off_road = c.off_road | (s_next.y < scen.scene.edge_right) | (
+            s_next.y > scen.scene.edge_left)
     log = Log(x=s_next.x, y=s_next.y, psi=s_next.psi, vx=s_next.vx, vy=s_next.vy, r=s_next.r,
               beta=jnp.arctan2(s_next.vy, jnp.maximum(s_next.vx, 1.0)), beta_hat=beta_hat,
               delta=s_next.delta, torque=s_next.torque, steer_cmd=u, torque_cmd=torque,
               r_des=r_des, mz=mz, y_ref=y_r[0], phi_ref=phi_r[0], qp_status=res.status,
               qp_iterations=res.iterations, soft_active=soft_active, fx=out.fx, fy=out.fy,
               fx_hat=fx_hat, fy_hat=fy_hat, mu=out.mu,
-              meas_skipped=est_ekf.skipped if cfg.estimator == "ekf" else jnp.zeros((), jnp.int32))
+              meas_skipped=est_ekf.skipped if cfg.estimator == "ekf" else jnp.zeros((), jnp.int32),
+              off_road=c.off_road)
     carry = Carry(plant=s_next, u_prev=u, warm=mpc.shift(mcfg, res), r_t=r_t, integ=integ,
-                  beta_hat=beta_hat, torque_prev=torque, k=c.k + 1, ekf=est_ekf, lstm=est_lstm)
+                  beta_hat=beta_hat, torque_prev=torque, k=c.k + 1, ekf=est_ekf, lstm=est_lstm,
+                  off_road=off_road)
     return carry, log
 
 

@@ -210,7 +210,7 @@ def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_pre
     return p, q, a, lo, hi, x_scale, soft
 
 
-def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
+def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None, maxiter=None):
     """The MPC QP with its soft output rows. Returns (QPResult, soft_active: an output
     row lies outside its bound at the solution, i.e. the slack was used).
 
@@ -219,7 +219,8 @@ def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
     batch iterates with them only as long as its slowest problem that needs the slack.
     """
     res = qp.solve(p, q, a, lo, hi, x_scale=x_scale, warm=warm, soft=soft, tol=cfg.qp_tol,
-                   maxiter=cfg.qp_maxiter, phases=cfg.qp_phases, rho=cfg.qp_rho,
+                   maxiter=cfg.qp_maxiter if maxiter is None else maxiter,
+                   phases=cfg.qp_phases, rho=cfg.qp_rho,
                    rho_soft=cfg.qp_rho_soft)
     y = soft.S @ res.z
     scale = jnp.maximum(jnp.abs(soft.us - soft.ls), 1.0)
@@ -228,7 +229,7 @@ def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None):
 
 
 def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_hat, ref,
-         warm=None):
+         warm=None, active=None):
     """One MPC step.
 
     Args:
@@ -237,6 +238,9 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
       fx_hat: (4,) [N] estimated longitudinal tire forces.
       ref: (2 Np,) [rad, m] stacked reference [phi_1, Y_1, ..., phi_Np, Y_Np].
       warm: previous step's QPResult, shifted by one move (see ``shift``), or None.
+      active: optional bool; False skips the ADMM iterations (a problem of a batch that
+        no longer matters, e.g. a car that has left the road, then does not hold the
+        batch's while loop).
     Returns:
       (u (4,) [rad] new steer command, QPResult, soft_active). A QP that did not converge
       holds ``u_prev`` (the caller counts ``result.status != SOLVED``); ``soft_active``
@@ -247,7 +251,8 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
     f_mat, h_mat, e_vec = condense(*augment(ad, bd, d), cfg.n_pred, cfg.n_ctrl)
     xa0 = jnp.concatenate([x0, u_prev])
     p, q, am, lo, hi, xs, soft = build_qp(cfg, w, f_mat, h_mat, e_vec, xa0, ref, u_prev)
-    res, soft_active = solve(cfg, p, q, am, lo, hi, xs, soft, warm)
+    maxiter = None if active is None else jnp.where(active, cfg.qp_maxiter, 0)
+    res, soft_active = solve(cfg, p, q, am, lo, hi, xs, soft, warm, maxiter)
     u = jnp.where(res.status == qp.SOLVED, u_prev + res.z[:NU], u_prev)
     return u, res, soft_active
 

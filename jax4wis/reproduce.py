@@ -14,7 +14,10 @@ For each estimator, steps 2 (4wisd-dyc), 3 and 4 are one batch of one compiled p
 (noise enters through ``Scenario.noise_gain``); the batch is sharded across all JAX
 devices (``jax.sharding``), so the same command uses every GPU of a machine.
 
-Settings every run shares, and why: tuned MPC weights (the paper's Q = 1, R = 1000 in SI
+Settings every run shares, and why: a run stops (its state frozen) once the car is
+beyond a road edge (``LoopConfig.stop_off_road``): its outcome is decided, and a lost car
+would otherwise hold its whole batch in the QP's vmapped loop; so departures of runs
+that left the road are measured up to that moment. Tuned MPC weights (the paper's Q = 1, R = 1000 in SI
 units leave the road even with true forces: ``sim/mpc_weights.py``); the DYC's friction
 bound uses the true mu (``mu_mode="oracle"``), so the estimators differ only in the forces
 and side-slip they supply; the EKF with the printed covariances.
@@ -142,7 +145,7 @@ def runner(controller, estimator, n_steps, noisy):
     """A cached jitted, vmapped closed loop: (Scenario batch, LSTM estimator or None) ->
     Log batch (the estimator is an argument, so new weights of one shape reuse it)."""
     cfg = closed_loop.LoopConfig(controller=controller, estimator=estimator,
-                                 noise_case=1 if noisy else 0,
+                                 noise_case=1 if noisy else 0, stop_off_road=True,
                                  dyc=dyc.DYCConfig(mu_mode="oracle"))
     key = (cfg, n_steps)
     if key not in _RUNNERS:

@@ -184,7 +184,7 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
 
     if cfg.pretrained:
         est, _ = lstm.load(cli.DEFAULT_LSTM)
-        return est, {"source": "shipped", "path": cli.DEFAULT_LSTM}
+        return est, {"source": "shipped", "path": "jax4wis/weights/lstm"}
     data = os.path.join(out_dir, "lstm-data")
     os.makedirs(data, exist_ok=True)
     if not os.path.isfile(os.path.join(data, "metadata.json")):
@@ -199,7 +199,8 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
     run = os.path.join(out_dir, "lstm-run")
     summary = training.train(data, run, tcfg, resume=True, progress=progress)
     est, _ = lstm.load(os.path.join(run, "best"))
-    return est, {"source": "trained", "path": run, "train_config": tcfg.to_json(),
+    return est, {"source": "trained", "path": "lstm-run (in the output folder)",
+                 "train_config": tcfg.to_json(),
                  "best_val_rmse_N": summary["best_val_rmse_N"],
                  "best_iteration": summary["best_iteration"]}
 

@@ -86,3 +86,19 @@ def test_estimator_settings_are_checked():
     cfg = closed_loop.LoopConfig(estimator="lstm")
     with pytest.raises(ValueError, match="trained weights"):
         closed_loop.init(P, closed_loop.paper_scenario(), cfg)
+
+
+def test_stop_off_road_freezes_a_lost_run():
+    """4wisd-dyc with the linear-tire guess leaves the road over the 0.2 patch; with
+    ``stop_off_road`` its state is held from then on and no more QP iterations run."""
+    cfg = closed_loop.LoopConfig(controller="4wisd-dyc", estimator="none", stop_off_road=True)
+    scen = closed_loop.paper_scenario(mu_low=0.2)
+    log = jax.tree.map(np.asarray, jax.jit(
+        lambda sc: closed_loop.simulate(P, mpc.TUNED, sc, 450, cfg)[1])(scen))
+    off = log.off_road
+    assert off.any() and not off[0], "the run should leave the road"
+    k = int(np.argmax(off))
+    assert log.y[k - 1] < scen.scene.edge_right or log.y[k - 1] > scen.scene.edge_left
+    assert np.all(log.y[k:] == log.y[k - 1]) and np.all(log.x[k:] == log.x[k - 1])
+    assert np.all(log.qp_iterations[k:] == 0)
+    assert np.all(off[k:])

@@ -208,8 +208,11 @@ def _build_parser():
                        "trajectories.npz, figures like the paper's Figs. 8-17 and report.md, "
                        "which sets our numbers beside the paper's.")
     r.add_argument("--full", action="store_true",
-                   help="paper scale: 1024 training runs, 100 epochs, 1024 sweep scenarios "
-                   "(hours on a CPU)")
+                   help="paper scale: 1024 closed-loop training runs, 100 GP-EI trials over "
+                   "Table II's ranges (each a 500-700-epoch training: days on a CPU), 1024 "
+                   "sweep scenarios")
+    r.add_argument("--bo-trials", type=int, default=None,
+                   help="tune the LSTM by this many GP-EI trials first (default 0; --full 100)")
     r.add_argument("--pretrained", action="store_true",
                    help="use the shipped LSTM instead of training one")
     r.add_argument("--sweep", type=int, default=None,
@@ -304,6 +307,10 @@ def _cmd_reproduce(a):
         if a.sweep < 0:
             raise UsageError(f"--sweep must be >= 0, got {a.sweep}")
         kw["sweep"] = a.sweep
+    if a.bo_trials is not None:
+        if a.bo_trials < 0:
+            raise UsageError(f"--bo-trials must be >= 0, got {a.bo_trials}")
+        kw["bo_trials"] = a.bo_trials
     cfg = reproduce.ReproduceConfig.full(**kw) if a.full else reproduce.ReproduceConfig(**kw)
     t0 = time.perf_counter()
     with _atomic_dir(a.out, a.overwrite) as tmp:

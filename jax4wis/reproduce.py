@@ -55,7 +55,10 @@ class ReproduceConfig:
       seconds: [s] length of every closed-loop run (paper: 10).
       sweep: random scenarios per estimator (>= 256 for the study; tests use fewer).
       data_scenarios, data_seconds: closed-loop training runs for the LSTM.
-      epochs: LSTM training epochs (other hyperparameters: ``training.TrainConfig``).
+      epochs: LSTM training epochs (other hyperparameters: ``training.TrainConfig``),
+        when ``bo_trials`` is 0.
+      bo_trials, bo_space: > 0 tunes the LSTM's eight hyperparameters by GP-EI
+        (``jax4wis.tune``, space "quick" or "paper") and uses the best trial's estimator.
       pretrained: use the shipped LSTM instead of training one.
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
@@ -67,6 +70,8 @@ class ReproduceConfig:
     data_scenarios: int = 96
     data_seconds: float = 10.0
     epochs: int = 15
+    bo_trials: int = 0
+    bo_space: str = "quick"
     pretrained: bool = False
     controllers: tuple = closed_loop.CONTROLLERS
     estimators: tuple = ESTIMATORS
@@ -85,8 +90,11 @@ class ReproduceConfig:
 
     @classmethod
     def full(cls, **kw):
-        """Paper-scale: 1024 closed-loop training runs, 100 epochs, 1024 sweep scenarios."""
-        return cls(**{"sweep": 1024, "data_scenarios": 1024, "epochs": 100, **kw})
+        """Paper-scale: 1024 closed-loop training runs, 100 GP-EI trials over Table II's
+        ranges (each trial a 500-700-epoch training run: days on a CPU), 1024 sweep
+        scenarios."""
+        return cls(**{"sweep": 1024, "data_scenarios": 1024, "bo_trials": 100,
+                      "bo_space": "paper", **kw})
 
 
 def _f(v):
@@ -194,6 +202,19 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
         loopdata.generate(data, cfg.data_scenarios, cfg.data_seconds, cfg.seed,
                           controllers=("4wisd-dyc",), chunk=min(64, cfg.data_scenarios),
                           progress=progress)
+    if cfg.bo_trials > 0:
+        from jax4wis import tune
+
+        log(f"tuning the LSTM: {cfg.bo_trials} GP-EI trials, {cfg.bo_space} space")
+        s = tune.tune(data, os.path.join(out_dir, "lstm-tune"), cfg.bo_trials,
+                      space=cfg.bo_space, seed=cfg.seed, progress=progress)
+        if s.get("best_trial") is None:
+            raise RuntimeError("every tuning trial failed; see lstm-tune/summary.json")
+        est, _ = lstm.load(os.path.join(out_dir, "lstm-tune", "best"))
+        return est, {"source": "tuned", "path": "lstm-tune (in the output folder)",
+                     "best_params": s["best_params"],
+                     "best_val_rmse_N": s["best_value_val_rmse_N"], "trials": s["trials"],
+                     "failed_trials": s["failed"]}
     tcfg = training.TrainConfig(max_epochs=cfg.epochs, seed=cfg.seed)
     log(f"training the LSTM: {cfg.epochs} epochs")
     run = os.path.join(out_dir, "lstm-run")

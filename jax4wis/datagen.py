@@ -163,6 +163,16 @@ def finite_rows(logs) -> np.ndarray:
     return ok
 
 
+def write_shard(out_dir, shards, logs, ok):
+    """Write the rows ``ok`` of each logged group as the next shard (``.npy`` per group),
+    append its entry to ``shards``; returns the number of scenarios written."""
+    name = f"shard_{len(shards):05d}"
+    for g, a in logs.items():
+        np.save(os.path.join(out_dir, f"{name}.{g}.npy"), np.ascontiguousarray(a[ok]))
+    shards.append({"name": name, "scenarios": int(ok.sum())})
+    return int(ok.sum())
+
+
 def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
              params: VehicleParams | None = None, progress=True, batch_fn=None):
     """Generate a data set into ``out_dir`` (which must exist and be empty).
@@ -206,11 +216,7 @@ def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
         t = scenario_table(jax.tree.map(lambda a: np.asarray(a)[ok], scen._replace(key=None)))
         t["index"] = idx[ok].tolist()
         table = t if table is None else {k: table[k] + t[k] for k in table}
-        name = f"shard_{len(shards):05d}"
-        for g, a in logs.items():
-            np.save(os.path.join(out_dir, f"{name}.{g}.npy"), np.ascontiguousarray(a[ok]))
-        shards.append({"name": name, "scenarios": int(ok.sum())})
-        n_written += int(ok.sum())
+        n_written += write_shard(out_dir, shards, logs, ok)
         bar.update(int(real.sum()))
     bar.close()
     meta = {

@@ -119,11 +119,7 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
         t = _table(pick(scen), pick(w), [controller] * int(ok.sum()))
         t["index"] = idx[ok].tolist()
         table = t if table is None else {k: table[k] + t[k] for k in table}
-        name = f"shard_{len(shards):05d}"
-        for g, a in logs.items():
-            np.save(os.path.join(out_dir, f"{name}.{g}.npy"), np.ascontiguousarray(a[ok]))
-        shards.append({"name": name, "scenarios": int(ok.sum())})
-        n_written += int(ok.sum())
+        n_written += datagen.write_shard(out_dir, shards, logs, ok)
         bar.update(int(real.sum()))
     bar.close()
     meta = {

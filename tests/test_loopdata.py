@@ -1,0 +1,37 @@
+"""Closed-loop training data: the datagen format, and rows that are the loop's own."""
+
+import json
+import os
+
+import jax
+import numpy as np
+
+from jax4wis import closed_loop, datagen, dyc, loopdata, sensors
+from jax4wis.params import VehicleParams
+
+
+def test_closed_loop_data_rows_are_the_loops_readings_and_commands(tmp_path):
+    out = str(tmp_path)
+    meta = loopdata.generate(out, 2, 0.5, seed=4, controllers=("4wisd-dyc",), chunk=2,
+                             progress=False)
+    assert meta["scenarios_written"] == 2 and meta["rate_hz"] == 100.0
+    assert json.load(open(os.path.join(out, "metadata.json")))["source"] == "closed-loop"
+    sens = np.load(os.path.join(out, "shard_00000.sensors.npy"))
+    inputs = np.load(os.path.join(out, "shard_00000.inputs.npy"))
+    assert sens.shape == (2, 50, len(sensors.CHANNELS)) and inputs.shape == (2, 50, 8)
+    # scenario 1 again through closed_loop.simulate: row k = after step k, command of step k
+    scen, w = loopdata.sample(jax.random.fold_in(jax.random.key(4), 1))
+    cfg = closed_loop.LoopConfig(controller="4wisd-dyc", estimator="oracle",
+                                 dyc=dyc.DYCConfig(mu_mode="oracle"))
+    log = jax.jit(lambda sc, w: closed_loop.simulate(VehicleParams(), w, sc, 50, cfg)[1])(
+        scen, w)
+    ch = list(sensors.CHANNELS)
+    np.testing.assert_allclose(sens[1, :, ch.index("yaw_rate")], np.asarray(log.r), atol=1e-6)
+    np.testing.assert_allclose(sens[1, :, ch.index("vx")], np.asarray(log.vx), rtol=1e-6)
+    np.testing.assert_allclose(inputs[1, :, :4], np.asarray(log.steer_cmd), atol=1e-7)
+    np.testing.assert_allclose(inputs[1, :, 4:], np.asarray(log.torque_cmd), rtol=1e-5,
+                               atol=1e-3)
+    # the format the LSTM's training reads
+    loader = datagen.WindowLoader(out, window=25, batch_size=2)
+    x, y = next(iter(loader))
+    assert x.shape == (2, 25, 5) and y.shape == (2, 25, 8)

@@ -290,8 +290,11 @@ def _cmd_tune(a):
 
     if not os.path.isfile(os.path.join(a.data, "metadata.json")):
         raise UsageError(f"--data {a.data}: no metadata.json (not a `jax4wis generate` folder)")
-    s = tune.tune(a.data, a.out, a.trials, space=a.space, seed=a.seed,
-                  progress=not a.no_progress)
+    try:
+        s = tune.tune(a.data, a.out, a.trials, space=a.space, seed=a.seed,
+                      progress=not a.no_progress)
+    except ValueError as err:  # bad data set, or a resume with other settings
+        raise UsageError(str(err)) from None
     best = s.get("best_value_val_rmse_N")
     print(f"tune: {s['trials']} trials ({s['failed']} failed); best validation RMSE "
           f"{'n/a' if best is None else f'{best:.1f} N'} with {s.get('best_params')} -> "
@@ -311,7 +314,11 @@ def _cmd_reproduce(a):
         if a.bo_trials < 0:
             raise UsageError(f"--bo-trials must be >= 0, got {a.bo_trials}")
         kw["bo_trials"] = a.bo_trials
-    cfg = reproduce.ReproduceConfig.full(**kw) if a.full else reproduce.ReproduceConfig(**kw)
+    try:
+        cfg = (reproduce.ReproduceConfig.full(**kw) if a.full
+               else reproduce.ReproduceConfig(**kw))
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     t0 = time.perf_counter()
     with _atomic_dir(a.out, a.overwrite) as tmp:
         res = reproduce.run(tmp, cfg, progress=not a.no_progress,
@@ -347,7 +354,13 @@ def _cmd_evaluate(a):
     t0 = time.perf_counter()
     if "ekf" in names:
         cfg = ekf.EKFConfig() if a.ekf_covariance == "paper" else ekf.EKFConfig.matched()
-        results["ekf"] = ekf.evaluate(VehicleParams(), cfg, a.data, scen, a.noise_case, a.seed)
+        try:
+            results["ekf"] = ekf.evaluate(VehicleParams(), cfg, a.data, scen, a.noise_case,
+                                          a.seed)
+        except (ValueError, OSError) as err:
+            raise UsageError(f"--data {a.data}: {err}") from None
+        except FloatingPointError as err:
+            raise RuntimeError(f"EKF: {err}") from None
         config["ekf_covariance"] = a.ekf_covariance
     if "lstm" in names:
         est, path = _load_lstm(a.lstm)

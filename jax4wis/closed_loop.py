@@ -187,6 +187,8 @@ def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig, lstm_est=None) 
                        unconstrained=jnp.asarray(True))
     est_ekf, est_lstm = (), ()
     if cfg.estimator == "ekf":
+        # initialised from the noise-free start (the car starts at a known cruise); the
+        # first step then predicts dt from it and updates with the first (noisy) reading
         zero4 = jnp.zeros(4, s0.vx.dtype)
         out0 = vehicle.outputs(params, scen.road, s0, Command(zero4, zero4))
         y0 = ekf.measurement_vector(sensors.measure(s0, out0))

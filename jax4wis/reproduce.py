@@ -285,7 +285,8 @@ def run(out_dir, cfg: ReproduceConfig = ReproduceConfig(), progress=True, log=pr
         f.write(report(results))
     timings["total_s"] = time.perf_counter() - t_start
     with open(os.path.join(out_dir, "timings.json"), "w") as f:
-        json.dump({k: round(v, 2) for k, v in timings.items()}, f, indent=1)
+        json.dump({**{k: round(v, 2) for k, v in timings.items()},
+                   "devices": [str(d) for d in jax.devices()]}, f, indent=1)
     return results
 
 
@@ -312,8 +313,7 @@ def _summary(ms, specs):
 
 def _results(cfg, paper, noise, sweep, specs, lstm_info):
     res = {"config": {**dataclasses.asdict(cfg), "mpc_weights": "tuned (Q 50, R 1)",
-                      "dyc_mu_mode": "oracle", "ekf_covariance": "paper",
-                      "devices": len(jax.devices())},
+                      "dyc_mu_mode": "oracle", "ekf_covariance": "paper"},
            "lstm": lstm_info,
            "paper_scene": {f"{c}/{e}": m for (c, e), m in paper.items()},
            "noise_cases": {}, "sweep": {}, "paper": PAPER}

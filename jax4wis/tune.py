@@ -79,6 +79,16 @@ def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
     rate = float(meta["rate_hz"])
     os.makedirs(os.path.join(out_dir, "trials"), exist_ok=True)
     log_path = os.path.join(out_dir, "trials.jsonl")
+    ident = {"data": training._data_identity(meta), "space": space_name, "seed": seed}
+    ident_path = os.path.join(out_dir, "tune_data.json")
+    if os.path.exists(ident_path):
+        with open(ident_path) as f:
+            old = json.load(f)
+        if old != json.loads(json.dumps(ident)):
+            raise ValueError(f"{out_dir} was tuned with {old}, not {ident}; use another --out")
+    else:
+        with open(ident_path, "w") as f:
+            json.dump(ident, f, indent=1)
     counter = {"i": 0}
     if os.path.exists(log_path):
         counter["i"] = len(bo.load_log(log_path)[1])

@@ -13,10 +13,9 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 
-from jax4wis import manoeuvres, units
+from jax4wis import fsutil, manoeuvres, units
 
 
 class UsageError(Exception):
@@ -80,21 +79,13 @@ def _atomic_dir(out, overwrite):
             raise UsageError(f"--out {out} exists and is not a folder")
         if os.listdir(out) and not overwrite:
             raise UsageError(f"--out {out} already holds data; pass --overwrite to replace it")
-    parent = os.path.dirname(out)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tmp-" + os.path.basename(out) + "-", dir=parent)
+    tmp = fsutil.temp_sibling(out)
     try:
         yield tmp
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if os.path.exists(out):
-        trash = tmp + ".old"
-        os.rename(out, trash)
-        os.rename(tmp, out)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.rename(tmp, out)
+    fsutil.replace_folder(tmp, out)
 
 
 def _output_args(parser):
@@ -382,16 +373,12 @@ def _cmd_evaluate(a):
     return 0
 
 
-#: the LSTM weights shipped in the package (trained by `jax4wis train`; see its README)
-DEFAULT_LSTM = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights", "lstm")
-
-
 def _load_lstm(path):
     """(Estimator, folder) from a trained-LSTM folder, a run folder (its best/), or the
     shipped default; a missing or corrupt checkpoint is a one-line usage error."""
     from jax4wis import lstm
 
-    path = os.path.abspath(path or DEFAULT_LSTM)
+    path = os.path.abspath(path or lstm.DEFAULT_WEIGHTS)
     if os.path.isdir(os.path.join(path, "best")):
         path = os.path.join(path, "best")
     try:

@@ -43,7 +43,6 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 from typing import Any
 
 import flax.linen as nn
@@ -52,7 +51,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
 
-from jax4wis import datagen, sensors
+from jax4wis import datagen, fsutil, sensors
+
+#: the estimator shipped in the package (see its README.md)
+DEFAULT_WEIGHTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights", "lstm")
 
 FORMAT = "jax4wis-lstm"
 FORMAT_VERSION = 1
@@ -473,23 +475,14 @@ def predict(est: Estimator, xs_raw, carry=None, custom_vjp=True):
 def write_folder(path, files: dict):
     """Write ``{name: bytes}`` as the folder ``path``, atomically: into a temporary sibling,
     which replaces ``path`` only when every file is written and synced."""
-    path = os.path.abspath(path)
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tmp-" + os.path.basename(path) + "-", dir=parent)
+    tmp = fsutil.temp_sibling(path)
     try:
         for name, data in files.items():
             with open(os.path.join(tmp, name), "wb") as f:
                 f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
-        if os.path.exists(path):
-            trash = tmp + ".old"
-            os.rename(path, trash)
-            os.rename(tmp, path)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
+        fsutil.replace_folder(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

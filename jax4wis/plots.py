@@ -22,6 +22,13 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, out_dir, name):
+    """Lay out, write ``out_dir/name`` at 110 dpi, and free the figure."""
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, name), dpi=110)
+    plt.close(fig)
+
+
 def open_loop(a, road, out_dir, title=""):
     """Write overview.png, wheels.png and path.png from an open-loop trajectory dict."""
     plt = _plt()
@@ -45,9 +52,7 @@ def open_loop(a, road, out_dir, title=""):
     for x in ax.flat:
         x.grid(alpha=0.3)
     fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "overview.png"), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, "overview.png")
 
     fig, ax = plt.subplots(3, 1, figsize=(10, 9), sharex=True)
     for k, (key, lab) in enumerate((("out_fz", "wheel load Fz"), ("out_fx", "longitudinal Fx"),
@@ -58,9 +63,7 @@ def open_loop(a, road, out_dir, title=""):
     ax[0].legend(WHEELS, fontsize=8, ncol=4)
     ax[-1].set(xlabel="t [s]")
     ax[0].set_title("wheel loads and tire forces (wheel frame)")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "wheels.png"), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, "wheels.png")
 
     fig, ax = plt.subplots(figsize=(11, 3.5))
     x, y = a["state_x"], a["state_y"]
@@ -73,9 +76,7 @@ def open_loop(a, road, out_dir, title=""):
     if np.size(road.patch_mu):
         ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "path.png"), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, "path.png")
 
 
 def scene_panel(ax, scene, road, x_ref, y_ref):
@@ -105,9 +106,7 @@ def closed_loop(g, scene, road, x_ref, y_ref, out_dir, title=""):
     ax.set(xlabel="X [m]", ylabel="Y [m]", title=title, xlim=(0, max(g["x"].max(), 1.0)))
     ax.legend(fontsize=8, ncol=4)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "path.png"), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, "path.png")
 
     fig, ax = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
     ax[0, 0].plot(t, units.to_deg(g["delta"]))
@@ -126,18 +125,14 @@ def closed_loop(g, scene, road, x_ref, y_ref, out_dir, title=""):
     ax[1, 1].legend(fontsize=8)
     for x in ax.flat:
         x.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "controls.png"), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, "controls.png")
 
     fig, ax = plt.subplots(figsize=(5, 4.5))
     beta = g["beta"]
     ax.plot(units.to_deg(beta), units.to_deg(np.gradient(beta, t[1] - t[0])))
     ax.set(xlabel="beta [deg]", ylabel="d beta / dt [deg/s]", title="side-slip phase portrait")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "phase.png"), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, "phase.png")
 
 
 def forces(g, out_dir, estimator="", name="forces.png"):
@@ -158,9 +153,7 @@ def forces(g, out_dir, estimator="", name="forces.png"):
             if row == 1:
                 a.set(xlabel="t [s]")
     ax[0, 0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, name), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, name)
 
 
 def sweep(rows, out_dir):
@@ -176,9 +169,7 @@ def sweep(rows, out_dir):
            title="closed-loop sweep")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "sweep.png"), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, "sweep.png")
 
 
 def _g(log, dt=0.01):
@@ -214,9 +205,7 @@ def reproduce_figures(traj, res, out_dir):
         ax[-1].legend(fontsize=8)
         for a in ax:
             a.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, "fig10_steer_phase.png"), dpi=110)
-        plt.close(fig)
+        _save(plt, fig, out_dir, "fig10_steer_phase.png")
         fig, ax = plt.subplots(1, len(pair), figsize=(6 * len(pair), 4), squeeze=False)
         for i, e in enumerate(pair):
             g = gs[f"4wisd-dyc/{e}"]
@@ -225,9 +214,7 @@ def reproduce_figures(traj, res, out_dir):
                          ylabel="[N m]")
             ax[0, i].legend(WHEELS, fontsize=8)
             ax[0, i].grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, "fig11_torques.png"), dpi=110)
-        plt.close(fig)
+        _save(plt, fig, out_dir, "fig11_torques.png")
     fig, ax = plt.subplots(figsize=(11, 4))
     scene_panel(ax, scen.scene, scen.road, x_ref, y_ref)
     for k, g in gs.items():
@@ -237,9 +224,7 @@ def reproduce_figures(traj, res, out_dir):
            xlim=(0, 230))
     ax.legend(fontsize=7, ncol=3)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "fig12_paths.png"), dpi=110)
-    plt.close(fig)
+    _save(plt, fig, out_dir, "fig12_paths.png")
     nc = res.get("noise_cases", {})
     if nc:
         fig, ax = plt.subplots(1, 2, figsize=(12, 4))
@@ -258,9 +243,7 @@ def reproduce_figures(traj, res, out_dir):
                       title=f"{kind.upper()}: noise against noise-free")
             ax[j].legend(fontsize=8)
             ax[j].grid(alpha=0.3, axis="y")
-        fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, "fig16_noise_relative_error.png"), dpi=110)
-        plt.close(fig)
+        _save(plt, fig, out_dir, "fig16_noise_relative_error.png")
         fig, ax = plt.subplots(len(nc), 1, figsize=(11, 3.6 * len(nc)), squeeze=False)
         for i, est in enumerate(nc):
             a = ax[i, 0]
@@ -273,9 +256,7 @@ def reproduce_figures(traj, res, out_dir):
                   ylabel="Y [m]", xlim=(0, 230))
             a.legend(fontsize=7, ncol=4)
             a.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, "fig17_noise_paths.png"), dpi=110)
-        plt.close(fig)
+        _save(plt, fig, out_dir, "fig17_noise_paths.png")
     sw = res.get("sweep", {})
     if sw and any(r["runs"] for r in sw.values()):
         fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -289,9 +270,7 @@ def reproduce_figures(traj, res, out_dir):
                title="sweep: 4WISD-DYC departure by estimator")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, "sweep_departure.png"), dpi=110)
-        plt.close(fig)
+        _save(plt, fig, out_dir, "sweep_departure.png")
         fig, ax = plt.subplots(1, 2, figsize=(12, 4))
         for j, key in enumerate(("collision_rate", "left_road_rate")):
             for est, s in sw.items():
@@ -303,6 +282,4 @@ def reproduce_figures(traj, res, out_dir):
                       title=f"sweep: {key.replace('_', ' ')} against low mu")
             ax[j].legend(fontsize=8)
             ax[j].grid(alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, "sweep_rates.png"), dpi=110)
-        plt.close(fig)
+        _save(plt, fig, out_dir, "sweep_rates.png")

@@ -188,10 +188,10 @@ def relative_error(rmse_p, rmse_n):
 
 
 def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
-    from jax4wis import cli, loopdata, lstm, training
+    from jax4wis import loopdata, lstm, training
 
     if cfg.pretrained:
-        est, _ = lstm.load(cli.DEFAULT_LSTM)
+        est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)
         return est, {"source": "shipped", "path": "jax4wis/weights/lstm"}
     data = os.path.join(out_dir, "lstm-data")
     os.makedirs(data, exist_ok=True)

@@ -228,6 +228,45 @@ def _build_parser():
     t.add_argument("--space", choices=("quick", "paper"), default="quick")
     t.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tc = sub.add_parser(
+        "tune-controller", help="tune MPC weights and DYC gains: gradient vs Bayesian",
+        description="Tune the controller's eight numbers (MPC Q = q_phi, q_y and R = r; DYC "
+        "eta, k1, k2, boundary layer phi, yaw-rate lag tau_r) over a batch of random "
+        "friction scenarios, by gradient descent (Adam, optax) through the differentiable "
+        "closed loop (plant, estimator, APF, MPC with its QP differentiated implicitly, DYC), "
+        "or by the GP-EI Bayesian optimiser on the same smooth metric (departure from the "
+        "APF path, side-slip and effort), and report it before and after on as many held-out "
+        "scenarios. Both start from the shipped settings (mpc.TUNED, DYCConfig()) and search "
+        "a box of --range-factor either side in log space. Writes setup.json, "
+        "scenarios.json, METHOD/history.jsonl (every evaluation, before the next), "
+        "summary.json, tuning.png (metric against wall time) and report.md. The same "
+        "command again resumes; a folder made with other settings is refused.")
+    tc.add_argument("--method", choices=("gradient", "bayes", "both"), default="both",
+                    help="gradient, bayes or both (default both, one after the other)")
+    tc.add_argument("--scenarios", type=_count, default=8,
+                    help="training scenarios, and as many held-out ones (default 8)")
+    tc.add_argument("--seconds", type=_positive("horizon"), default=4.0,
+                    help="closed-loop horizon per scenario [s] (default 4)")
+    tc.add_argument("--controller", choices=("fws", "4wis", "4wisd-dyc"),
+                    default="4wisd-dyc", help="controller (default 4wisd-dyc)")
+    tc.add_argument("--estimator", choices=("oracle", "none", "ekf", "lstm"), default="oracle",
+                    help="tire forces the controllers get (default oracle; lstm: the "
+                    "shipped weights)")
+    tc.add_argument("--steps", type=_count, default=40,
+                    help="gradient evaluations (the first at the start; default 40)")
+    tc.add_argument("--trials", type=_count, default=150,
+                    help="Bayesian trials (the first at the start; default 150)")
+    tc.add_argument("--budget-s", type=_positive("budget"), default=300.0,
+                    help="wall-time budget per method [s], compilation excluded (default "
+                    "300); a method stops at its count or its budget, whichever comes first")
+    tc.add_argument("--lr", type=_positive("learning rate"), default=0.05,
+                    help="Adam step size on the log-parameters (default 0.05)")
+    tc.add_argument("--range-factor", type=_positive("range factor"), default=10.0,
+                    help="search box [x0/f, x0*f] around the start (default 10)")
+    tc.add_argument("--seed", type=int, default=0, help="training scenarios' seed; held-out "
+                    "ones use seed + 1000 (default 0)")
+    tc.add_argument("--out", required=True, metavar="RUN", help="run folder (created or resumed)")
+    tc.add_argument("--no-progress", action="store_true", help="no progress bar")
     sub.add_parser("train", add_help=False,
                    help="train the LSTM tire-force estimator (see jax4wis train --help)")
     e = sub.add_parser("evaluate", help="tire-force RMSE of the EKF and the LSTM (Table III)",
@@ -290,6 +329,24 @@ def _cmd_tune(a):
     print(f"tune: {s['trials']} trials ({s['failed']} failed); best validation RMSE "
           f"{'n/a' if best is None else f'{best:.1f} N'} with {s.get('best_params')} -> "
           f"{a.out}/best_config.json")
+    return 0
+
+
+def _cmd_tune_controller(a):
+    from jax4wis import controller_tuning as ct
+
+    if not a.range_factor > 1.0:
+        raise UsageError(f"--range-factor must be > 1, got {a.range_factor:g}")
+    setup = ct.Setup(controller=a.controller, estimator=a.estimator, seconds=a.seconds,
+                     n_scenarios=a.scenarios, seed=a.seed, range_factor=a.range_factor)
+    methods = ct.METHODS if a.method == "both" else (a.method,)
+    try:
+        s = ct.tune(a.out, setup, methods, steps=a.steps, trials=a.trials,
+                    budget_s=a.budget_s, lr=a.lr, progress=not a.no_progress)
+    except ValueError as err:  # a resume with other settings, bad numbers
+        raise UsageError(str(err)) from None
+    print(ct.report(s))
+    print(f"tune-controller: -> {a.out}/summary.json, tuning.png, report.md")
     return 0
 
 
@@ -597,7 +654,8 @@ def main(argv=None):
         a = parser.parse_args(argv)
         return {"open-loop": _cmd_open_loop, "generate": _cmd_generate,
                 "simulate": _cmd_simulate, "evaluate": _cmd_evaluate,
-                "reproduce": _cmd_reproduce, "tune": _cmd_tune}[a.command](a)
+                "reproduce": _cmd_reproduce, "tune": _cmd_tune,
+                "tune-controller": _cmd_tune_controller}[a.command](a)
     except UsageError as e:
         msg = str(e)
         if not msg.startswith("jax4wis"):

@@ -253,9 +253,10 @@ def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
 
 
 def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carry,
-         cfg: LoopConfig, lstm_est=None):
+         cfg: LoopConfig, lstm_est=None, gains: dyc.DYCGains | None = None):
     """One control period. Returns (Carry, Log). ``lstm_est``: the trained estimator
-    (``lstm.load``) when ``cfg.estimator == "lstm"``."""
+    (``lstm.load``) when ``cfg.estimator == "lstm"``. ``gains``: the DYC's gains as
+    arrays (tunable, differentiable), default ``cfg.dyc``'s."""
     s = c.plant
     dt = cfg.plant.control_dt
     zero4 = jnp.zeros(4, s.vx.dtype)
@@ -277,8 +278,9 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
         fz_qs = dyc.quasi_static_loads(params, out.ax, out.ay)
         util = jnp.max(jnp.sqrt(fx_hat**2 + fy_hat**2) / jnp.maximum(fz_qs, 1.0))
         mu = dyc.friction_for_bound(cfg.dyc, mu_true, jnp.clip(util, 0.1, 1.2))
-        r_t, r_des = dyc.desired_yaw_rate(cfg.dyc, params, c.r_t, s.vx, u, mu, dt)
-        mz, _ = dyc.yaw_moment(cfg.dyc, params, s.r, r_des, beta_hat, fy_hat, s.delta)
+        g = cfg.dyc if gains is None else gains
+        r_t, r_des = dyc.desired_yaw_rate(g, params, c.r_t, s.vx, u, mu, dt)
+        mz, _ = dyc.yaw_moment(g, params, s.r, r_des, beta_hat, fy_hat, s.delta)
         t_dyc = dyc.torque_split(params, mz, s.delta, fz_qs)
     else:
         r_t, r_des, mz, t_dyc = c.r_t, jnp.zeros_like(s.r), jnp.zeros_like(s.r), zero4
@@ -312,8 +314,17 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
 
 
 def simulate(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, n_steps: int,
-             cfg: LoopConfig, lstm_est=None):
-    """Closed-loop run of ``n_steps`` control periods. Returns (final Carry, Log (T, ...))."""
+             cfg: LoopConfig, lstm_est=None, gains: dyc.DYCGains | None = None,
+             checkpoint: bool = False):
+    """Closed-loop run of ``n_steps`` control periods. Returns (final Carry, Log (T, ...)).
+
+    Differentiable (``jax.grad``) with respect to ``weights``, ``gains``, ``params``,
+    ``scen`` and ``lstm_est``: the MPC's QP by implicit differentiation, everything else
+    by reverse mode. ``checkpoint=True`` recomputes each control step in the backward
+    pass (``jax.checkpoint``) instead of storing its plant substeps and QP internals:
+    reverse-mode memory then grows with the carry per step only."""
     def body(c, _):
-        return step(params, weights, scen, c, cfg, lstm_est)
+        return step(params, weights, scen, c, cfg, lstm_est, gains)
+    if checkpoint:
+        body = jax.checkpoint(body)
     return jax.lax.scan(body, init(params, scen, cfg, lstm_est), None, length=n_steps)

@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
+from flax import struct
 
 from jax4wis.params import VehicleParams
 
@@ -61,13 +63,35 @@ class DYCConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
 
+    def gains(self) -> "DYCGains":
+        """The tunable gains as arrays."""
+        return DYCGains(**{k: jnp.asarray(getattr(self, k), jnp.result_type(float))
+                           for k in GAIN_NAMES})
+
+
+#: the DYC's tunable (and differentiable) numbers
+GAIN_NAMES = ("eta", "k1", "k2", "phi", "tau_r")
+
+
+@struct.dataclass
+class DYCGains:
+    """``DYCConfig``'s gains as a pytree of arrays, for tuning and gradients
+    (``closed_loop.step(..., gains=)``); same names, units and meaning. Wherever a
+    function here reads a gain it takes either a DYCConfig or a DYCGains."""
+
+    eta: jax.Array
+    k1: jax.Array
+    k2: jax.Array
+    phi: jax.Array
+    tau_r: jax.Array
+
 
 def bicycle_yaw_rate(params: VehicleParams, vx, delta_f):
     """[rad/s] steady-state yaw rate of the linear bicycle model (eq. 42)."""
     return vx / (params.wheelbase + params.understeer_gradient * vx * vx) * delta_f
 
 
-def desired_yaw_rate(cfg: DYCConfig, params, r_t, vx, delta, mu, dt):
+def desired_yaw_rate(cfg: DYCConfig | DYCGains, params, r_t, vx, delta, mu, dt):
     """Advance the lag state r_t by ``dt`` and return (r_t, r_des) (eq. 40-43)."""
     r_o = bicycle_yaw_rate(params, vx, 0.5 * (delta[0] + delta[1]))
     r_t = r_t + dt * (r_o - r_t) / cfg.tau_r
@@ -80,7 +104,7 @@ def lateral_yaw_moment(params: VehicleParams, fy, delta):
     return jnp.sum(fy * (params.wheel_x * jnp.cos(delta) + params.wheel_y * jnp.sin(delta)))
 
 
-def yaw_moment(cfg: DYCConfig, params, r, r_des, beta_hat, fy_hat, delta):
+def yaw_moment(cfg: DYCConfig | DYCGains, params, r, r_des, beta_hat, fy_hat, delta):
     """Sliding-mode yaw-moment request Mz [N m] (eq. 39, 45) and the surface s."""
     s = r - r_des + cfg.eta * beta_hat
     sat = jnp.clip(s / cfg.phi, -1.0, 1.0)

@@ -218,7 +218,10 @@ def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None, maxiter=Non
     cheaper per iteration) and adds the soft rows warm-started from that solution, so a
     batch iterates with them only as long as its slowest problem that needs the slack.
     """
-    res = qp.solve(p, q, a, lo, hi, x_scale=x_scale, warm=warm, soft=soft, tol=cfg.qp_tol,
+    # the solution is differentiable with respect to the QP data (weights, state,
+    # reference) by implicit differentiation (``qp.solve_implicit``)
+    res = qp.solve_implicit(p, q, a, lo, hi, x_scale=x_scale, warm=warm, soft=soft,
+                   tol=cfg.qp_tol,
                    maxiter=cfg.qp_maxiter if maxiter is None else maxiter,
                    phases=cfg.qp_phases, rho=cfg.qp_rho,
                    rho_soft=cfg.qp_rho_soft)
@@ -242,7 +245,9 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
         no longer matters, e.g. a car that has left the road, then does not hold the
         batch's while loop).
     Returns:
-      (u (4,) [rad] new steer command, QPResult, soft_active). A QP that did not converge
+      (u (4,) [rad] new steer command, QPResult, soft_active). ``u`` is differentiable
+      with respect to the weights, the state, the forces and the reference (the QP by
+      implicit differentiation of its exact solution). A QP that did not converge
       holds ``u_prev`` (the caller counts ``result.status != SOLVED``); ``soft_active``
       says an output bound needed its penalty (the "slack used" count).
     """

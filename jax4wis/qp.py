@@ -27,6 +27,10 @@ active-set method): the active set is guessed, the equality-constrained problem 
 and the result kept only if it passes the KKT checks, which also certifies it when ADMM
 itself has not met ``tol``. Measured: first move within 1e-6 deg of OSQP at 1e-10.
 
+``solve_implicit`` is ``solve`` with a gradient: the solution is differentiated
+implicitly through its KKT conditions (``jaxopt.implicit_diff.custom_root``), not
+through the iterations; the MPC uses it, so the closed loop is differentiable.
+
 Both work on an equilibrated problem: variables scaled by ``x_scale`` (for the MPC, the
 steer-rate limit), the cost by the larger of P's mean diagonal and |q|_inf (as OSQP
 does), every row to unit norm. Both first try the unconstrained minimiser (one small
@@ -357,3 +361,82 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
         w, dual, status, iters = jax.lax.cond(ok, exact, run, None)
     return QPResult(z=w * d, dual=dual, status=jnp.asarray(status).astype(jnp.int32),
                     iterations=jnp.asarray(iters).astype(jnp.int32), unconstrained=ok)
+
+
+# --- implicit differentiation -------------------------------------------------------
+#
+# The ADMM iterations (a while loop) are not differentiated. The solution z* of the QP
+# is a function of its data defined by the KKT conditions, written as a root
+# F(z, lam; data) = 0 in the original (unscaled) variables:
+#
+#     F1 = P z + q + A' lam + S' g(S z)           stationarity (g: the soft penalty's slope)
+#     F2 = A z - clip(A z + k lam, l, u)          complementarity of the box rows, k > 0
+#
+# F2 says lam = 0 on an inactive row (A z strictly inside) and A z = bound on an active
+# one; its Jacobian is that of the equality-constrained QP on the active set.
+# ``jaxopt.implicit_diff.custom_root`` turns this into a VJP: one linear solve with the
+# transposed Jacobian (a (n + m) square matrix, materialised and LU-solved: n = 16,
+# m = 32 for the MPC). The dual block gets a tiny negative ridge so that a degenerate
+# active set (two active rows that coincide, e.g. the first move at both its rate and
+# its magnitude bound) still has a (regularised) derivative instead of a NaN.
+
+
+def _kkt_residual(sol, P, q, A, l, u, kappa, soft, x_scale, lam_scale, maxiter):
+    del x_scale, lam_scale, maxiter  # the forward solver's, not the conditions'
+    z, lam = sol
+    g = P @ z + q + A.T @ lam
+    if soft is not None:
+        v = soft.S @ z
+        viol = v - jnp.clip(v, soft.ls, soft.us)
+        g = g + soft.S.T @ (soft.w1 * jnp.sign(viol) + soft.w2 * viol)
+    az = A @ z
+    return g, az - jnp.clip(az + kappa * lam, l, u)
+
+
+def _ridge_lu(matvec, b):
+    """Solve ``matvec(x) = b`` (b = (z part, dual part)) densely, with a relative ridge
+    of sqrt(machine eps) on the dual block's diagonal (see above)."""
+    bz, bl = b
+    n, m = bz.shape[0], bl.shape[0]
+    flat = lambda t: jnp.concatenate([t[0], t[1]])  # noqa: E731
+    eye = jnp.eye(n + m, dtype=bz.dtype)
+    cols = jax.vmap(lambda e: flat(matvec((e[:n], e[n:]))))(eye)   # rows of M'
+    mat = cols.T
+    scale = jnp.max(jnp.abs(mat))
+    ridge = jnp.sqrt(jnp.finfo(bz.dtype).eps) * scale
+    mat = mat - ridge * jnp.diag(jnp.concatenate([jnp.zeros(n, bz.dtype),
+                                                  jnp.ones(m, bz.dtype)]))
+    x = jnp.linalg.solve(mat, flat(b))
+    return x[:n], x[n:]
+
+
+def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=1000,
+                   **kwargs):
+    """``solve``, differentiable: the returned ``z`` has gradients with respect to P, q,
+    A, l, u and the soft rows' data by implicit differentiation of the KKT conditions
+    (the block comment above); ``dual`` and the rest carry none. Same arguments and
+    result as ``solve``. Where a QP did not converge its gradient is that of the
+    returned point's active set, i.e. meaningless: callers that hold a previous input
+    on ``status != SOLVED`` (``mpc.step``) take no gradient from it.
+    """
+    from jaxopt.implicit_diff import custom_root
+
+    xs = jnp.ones_like(q) if x_scale is None else x_scale
+    # the equilibration's cost and row scales, without gradient: they only set the units
+    # of the dual and of kappa
+    sg = jax.lax.stop_gradient
+    Pw, qw = sg(P) * xs[:, None] * xs[None, :], sg(q) * xs
+    c = jnp.maximum(jnp.mean(jnp.diag(Pw)), jnp.max(jnp.abs(qw)))
+    rn = jnp.maximum(jnp.linalg.norm(sg(A) * xs[None, :], axis=1), 1e-12)
+    kappa = rn * rn / c   # A z + kappa lam = rn (A_w w + y_w): the solver's own criterion
+    lam_scale = c / rn    # equilibrated dual -> original units
+
+    def forward(init, P, q, A, l, u, kappa, soft, x_scale, lam_scale, maxiter):
+        res = solve(P, q, A, l, u, x_scale=x_scale, warm=init, soft=soft, maxiter=maxiter,
+                    **kwargs)
+        lam = lam_scale * res.dual[:l.shape[0]]
+        return (res.z, lam), res
+
+    f = custom_root(_kkt_residual, has_aux=True, solve=_ridge_lu)(forward)
+    (z, _), res = f(warm, P, q, A, l, u, kappa, soft, xs, lam_scale, maxiter)
+    return res._replace(z=z)

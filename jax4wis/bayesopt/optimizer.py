@@ -226,7 +226,8 @@ class Optimizer:
 
 
 # ---- log ----
-def _append(path, obj):
+def append_log(path, obj) -> None:
+    """Append one JSON line to a log and fsync it (a crash loses at most that line)."""
     with open(path, "a") as f:
         f.write(json.dumps(obj, allow_nan=False) + "\n")
         f.flush()
@@ -257,7 +258,9 @@ def load_log(path) -> tuple:
     return objs[0], trials
 
 
-def _resume(opt: Optimizer, path) -> None:
+def resume(opt: Optimizer, path) -> None:
+    """Replay the trials of the log at ``path`` into a fresh ``opt`` (its seed, space and
+    config must be the log's): it then asks what the interrupted run would have asked."""
     header, trials = load_log(path)
     want = opt.header()
     for k in ("seed", "space", "config"):
@@ -295,10 +298,10 @@ def minimize(objective: Callable[[dict], float], space: Space, budget: int, seed
     if log_path is not None:
         log_path = os.fspath(log_path)
         if os.path.exists(log_path) and os.path.getsize(log_path) > 0:
-            _resume(opt, log_path)
+            resume(opt, log_path)
         else:
             os.makedirs(os.path.dirname(os.path.abspath(log_path)), exist_ok=True)
-            _append(log_path, opt.header())
+            append_log(log_path, opt.header())
     from tqdm.auto import tqdm
 
     bar = tqdm(total=budget, initial=min(len(opt.trials), budget), disable=not progress,
@@ -317,7 +320,7 @@ def minimize(objective: Callable[[dict], float], space: Space, budget: int, seed
                 value, reason = None, f"objective returned {value!r}, not a real scalar"
             trial = opt.tell(params, value, reason=reason, wall_s=wall)
             if log_path is not None:
-                _append(log_path, trial.to_json())
+                append_log(log_path, trial.to_json())
             bar.update(1)
             _set_postfix(bar, opt)
     finally:

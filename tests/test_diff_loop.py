@@ -1,0 +1,196 @@
+"""Gradients of the closed loop (issue: differentiable closed loop): the QP's implicit
+gradient and the whole loop's reverse-mode gradient against central finite differences
+in float64."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jax4wis import apf, controller_tuning as ct, mpc, qp
+from jax4wis.params import VehicleParams
+
+P = VehicleParams()
+CFG = mpc.MPCConfig()
+
+
+def _mpc_first_moves(wv, x0, u0, fx, ref, implicit):
+    w = mpc.MPCWeights(q_phi=wv[0], q_y=wv[1], r=wv[2])
+    a, b, f0 = mpc.linearize(P, x0, u0, fx)
+    f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(a, b, f0, x0, u0, CFG.dt)),
+                                       CFG.n_pred, CFG.n_ctrl)
+    p, q, am, lo, hi, xs, soft = mpc.build_qp(CFG, w, f_mat, h_mat, e_vec,
+                                              jnp.concatenate([x0, u0]), ref, u0)
+    solve = qp.solve_implicit if implicit else qp.solve
+    res = solve(p, q, am, lo, hi, x_scale=xs, soft=soft, tol=1e-10, maxiter=20000,
+                rho_soft=10.0)
+    return res.z, res.status
+
+
+def test_mpc_qp_implicit_gradient_matches_finite_differences():
+    """d(c . dU*)/d(Q, R) of a real MPC QP with some moves at their rate bound and some
+    free: implicit differentiation against central differences of re-solved QPs."""
+    with jax.enable_x64(True):
+        x0 = jnp.array([22.2, 0.0, 0.0, 0.0, 0.0])
+        u0 = jnp.array([0.01, -0.02, 0.015, 0.0])
+        fx = jnp.array([50.0, -80.0, 120.0, 30.0])
+        phi, y, _ = apf.local_path(apf.Scene(), 30.0, 0.0, x0[0], CFG.n_pred, CFG.dt)
+        ref = jnp.stack([phi, y], 1).reshape(-1)
+        w0 = jnp.array([5.0, 5.0, 1.0])
+        fwd = jax.jit(functools.partial(_mpc_first_moves, implicit=False))
+        z, status = fwd(w0, x0, u0, fx, ref)
+        assert int(status) == qp.SOLVED
+        at_bound = np.isclose(np.abs(np.asarray(z)), CFG.du_max * CFG.dt, rtol=1e-6)
+        assert 0 < at_bound.sum() < z.size   # a mixed active set
+        c = jnp.asarray(np.random.default_rng(0).normal(size=z.size))
+        g = jax.jit(jax.grad(lambda wv: c @ _mpc_first_moves(wv, x0, u0, fx, ref, True)[0]))(w0)
+        fd = []
+        for i in range(3):
+            e = jnp.zeros(3).at[i].set(1e-6 * w0[i])
+            fd.append((c @ fwd(w0 + e, x0, u0, fx, ref)[0] - c @ fwd(w0 - e, x0, u0, fx, ref)[0])
+                      / (2 * e[i]))
+        np.testing.assert_allclose(np.asarray(g), np.asarray(fd), rtol=1e-4)
+
+
+def test_soft_qp_implicit_gradient_matches_finite_differences():
+    """A QP with hard rows and soft rows outside their bounds: gradient of c . z* with
+    respect to every piece of data (P, q, A, l, u, soft bounds and weights)."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        n, m, k = 6, 6, 5
+        g = rng.normal(size=(n, n))
+        data = dict(P=jnp.asarray(g @ g.T + 0.5 * np.eye(n)), q=jnp.asarray(10 * rng.normal(size=n)),
+                    A=jnp.asarray(np.eye(n)[:m] + 0.1 * rng.normal(size=(m, n))),
+                    l=-jnp.ones(m), u=jnp.ones(m), S=jnp.asarray(rng.normal(size=(k, n))),
+                    ls=-0.3 * jnp.ones(k), us=0.3 * jnp.ones(k), w1=jnp.full(k, 0.0),
+                    w2=jnp.full(k, 20.0))
+        c = jnp.asarray(rng.normal(size=n))
+
+        def f(d, implicit):
+            soft = qp.Soft(d["S"], d["ls"], d["us"], d["w1"], d["w2"])
+            solve = qp.solve_implicit if implicit else qp.solve
+            res = solve(d["P"], d["q"], d["A"], d["l"], d["u"], soft=soft, tol=1e-11,
+                        maxiter=50000)
+            return c @ res.z, res
+
+        _, res = jax.jit(f, static_argnums=1)(data, False)
+        assert int(res.status) == qp.SOLVED
+        z = np.asarray(res.z)
+        sz = np.asarray(data["S"]) @ z
+        assert np.any(np.abs(sz) > 0.3 + 1e-3)   # soft rows in play
+        az = np.asarray(data["A"]) @ z
+        assert np.any(np.isclose(np.abs(az), 1.0, atol=1e-8))   # a hard row active
+        grad = jax.jit(jax.grad(lambda d: f(d, True)[0]))(data)
+        fwd = jax.jit(lambda d: f(d, False)[0])
+        touched = []
+        for name, v in data.items():
+            if name == "w1":
+                continue   # a linear penalty on rows outside their bounds: kink at 0
+            direction = jnp.asarray(rng.normal(size=v.shape))
+            h = 1e-6
+            fd = (fwd({**data, name: v + h * direction})
+                  - fwd({**data, name: v - h * direction})) / (2 * h)
+            an = jnp.sum(grad[name] * direction)
+            # relative to the sum's size without cancellation (the dual block's ridge,
+            # sqrt(eps), biases the gradient by about 1e-4 of its scale)
+            size = float(jnp.sum(jnp.abs(grad[name] * direction)))
+            assert abs(float(an) - float(fd)) <= 1e-3 * size + 1e-8, (name, float(an), float(fd))
+            touched.append(name) if size > 1e-6 else None
+        # every piece but the lower bounds (no row sits at one) moves the solution
+        assert touched == ["P", "q", "A", "u", "S", "ls", "us", "w2"], touched
+
+
+# one compiled closed loop (float64, 0.5 s, two scenarios) serves the gradient check
+# and the tuning-run tests below: its gradient takes a minute to compile
+SETUP = ct.Setup(seconds=0.5, n_scenarios=2, qp_tol=1e-8)
+SPECS = [{"mu_low": 0.3, "patch_x0_m": 5.0, "patch_x1_m": 40.0, "speed_kmh": 80.0,
+          "obstacle_x_m": 15.0, "noise_seed": 0},
+         {"mu_low": 0.5, "patch_x0_m": 8.0, "patch_x1_m": 30.0, "speed_kmh": 70.0,
+          "obstacle_x_m": 18.0, "noise_seed": 1}]
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """A tuning Problem on the two scenarios above (training and held-out), float64."""
+    with jax.enable_x64(True):
+        prob = ct.Problem(SETUP, log=lambda *a: None)
+        prob.specs = {"train": SPECS, "held_out": SPECS[::-1]}
+        prob.scens = {k: ct.scenarios(v) for k, v in prob.specs.items()}
+        yield prob
+
+
+def test_closed_loop_gradient_matches_finite_differences(problem):
+    """Gradient of the tuning surrogate over 0.5 s of two friction scenarios (obstacle
+    15-18 m ahead: the APF swerves, steer-rate bounds bind, the DYC acts) with respect
+    to the eight controller parameters, through plant, MPC (implicit QP gradient) and
+    DYC: each component against a central difference, float64.
+
+    The QPs are solved to 1e-8 here. At the loop's default tolerance (1e-3) some end
+    unpolished, and the implicit gradient (of the exact QP solutions) then differs from
+    finite differences of the loop as run by up to about 15 % (measured on this case).
+    """
+    theta = np.log(problem.x0)
+    j, aux, grad = problem.value_and_grad(theta)
+    assert np.all(np.isfinite(grad)) and np.isfinite(j)
+    h = 1e-5
+    fd = np.array([(problem.forward(theta + h * e)[0] - problem.forward(theta - h * e)[0])
+                   / (2 * h) for e in np.eye(theta.size)])
+    scale = np.max(np.abs(fd))
+    assert scale > 1e-3   # the parameters matter over this horizon
+    err = np.abs(grad - fd)
+    big = np.abs(fd) > 1e-2 * scale
+    assert big.sum() >= 6, (fd, ct.PARAM_NAMES)
+    np.testing.assert_array_less(err[big], 0.02 * np.abs(fd[big]),
+                                 err_msg=f"grad {grad}\nfd {fd}")
+    np.testing.assert_array_less(err, 1e-3 * scale + 0.02 * np.abs(fd))
+
+
+def test_tuning_run_records_resumes_and_reports(problem, tmp_path):
+    """``controller_tuning.tune`` (what ``jax4wis tune-controller`` runs) on the compiled
+    problem: both methods start at the start, Adam's first step is -lr sign(g), the
+    summary's best is the history's minimum, a second call resumes, and a folder made
+    with another setup is refused."""
+    import dataclasses
+    import json
+    import os
+
+    with jax.enable_x64(True):
+        out = str(tmp_path / "run")
+        kw = dict(budget_s=None, lr=0.05, progress=False, log=lambda *a: None, problem=problem)
+        s = ct.tune(out, SETUP, ct.METHODS, steps=2, trials=3, **kw)
+        hist = {m: ct._read_jsonl(os.path.join(out, m, "history.jsonl")) for m in ct.METHODS}
+        assert [len(hist[m]) for m in ct.METHODS] == [2, 3]
+        x0 = np.log(problem.x0)
+        j0, _, g0 = problem.value_and_grad(x0)
+        for m in ct.METHODS:
+            assert hist[m][0]["J"] == pytest.approx(j0, rel=1e-9)
+            assert s["methods"][m]["best"]["train"]["J"] == min(r["J"] for r in hist[m])
+        th1 = np.log([hist["gradient"][1]["theta"][k] for k in ct.PARAM_NAMES])
+        np.testing.assert_allclose(th1 - x0, -0.05 * np.sign(g0), rtol=1e-3)
+        assert s["start"]["held_out"]["J"] == pytest.approx(problem.forward(x0, "held_out")[0])
+        for f in ("summary.json", "tuning.png", "report.md", "setup.json", "scenarios.json"):
+            assert os.path.getsize(os.path.join(out, f)) > 0
+        with open(os.path.join(out, "summary.json")) as f:
+            assert json.load(f)["methods"]["bayes"]["evaluations"] == 3
+        # resume: more steps and trials continue the same runs
+        ct.tune(out, SETUP, ct.METHODS, steps=3, trials=4, **kw)
+        for m, n in (("gradient", 3), ("bayes", 4)):
+            h2 = ct._read_jsonl(os.path.join(out, m, "history.jsonl"))
+            assert len(h2) == n and [r["theta"] for r in h2[:n - 1]] == \
+                [r["theta"] for r in hist[m]]
+        with pytest.raises(ValueError, match="another setup"):
+            ct.tune(out, dataclasses.replace(SETUP, seconds=0.4), ct.METHODS, steps=1,
+                    trials=1, **{**kw, "problem": None})
+
+
+def test_cli_refuses_bad_numbers_in_one_line(tmp_path, capsys):
+    from jax4wis import cli
+
+    out = tmp_path / "run"
+    assert cli.main(["tune-controller", "--out", str(out), "--range-factor", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "range-factor" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    assert cli.main(["tune-controller", "--out", str(out), "--steps", "0"]) == 2

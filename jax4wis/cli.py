@@ -252,8 +252,8 @@ def _build_parser():
     tc.add_argument("--estimator", choices=("oracle", "none", "ekf", "lstm"), default="oracle",
                     help="tire forces the controllers get (default oracle; lstm: the "
                     "shipped weights)")
-    tc.add_argument("--steps", type=_count, default=40,
-                    help="gradient evaluations (the first at the start; default 40)")
+    tc.add_argument("--steps", type=_count, default=100,
+                    help="gradient evaluations (the first at the start; default 100)")
     tc.add_argument("--trials", type=_count, default=150,
                     help="Bayesian trials (the first at the start; default 150)")
     tc.add_argument("--budget-s", type=_positive("budget"), default=300.0,

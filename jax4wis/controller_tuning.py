@@ -113,11 +113,18 @@ class Setup:
       n_scenarios: training scenarios (and as many held-out ones).
       seed: training scenarios' seed; the held-out ones use seed + 1000.
       range_factor: the search box is [x0 / f, x0 f] around the starting point.
-      qp_tol: the MPC's QP tolerance (None: ``MPCConfig``'s). The gradient is that of
-        the exact QP solutions; at the default 1e-3 some QPs end unpolished and the
-        loop differentiates up to about 15 % away from finite differences of the loop
-        as run (tests: 0.05 % at 1e-8).
+      qp_tol: the MPC's QP tolerance (None: ``MPCConfig``'s 1e-3).
+      float64: run the loop in float64 (``jax.enable_x64``).
       surrogate: the metric.
+
+    Why float64 and QPs to 1e-8 by default: the gradient is that of the exact QP
+    solutions. Measured on the default 8 scenarios x 4 s (``tests`` and the note): in
+    float32 with the loop's 1e-3 QP tolerance the gradient's norm was 62 while the
+    surrogate's actual slope along it was under 1 (and the surrogate rose along -g):
+    unconverged or unpolished QPs and float32 rounding make J rough at the scale of
+    1e-3 steps, and the exact derivative of a rough function is no guide. In float64
+    with QPs to 1e-8 the gradient predicted the first decrease to 2 digits (norm 0.88)
+    and J fell steadily along -g. Both methods optimise the same (float64) objective.
     """
 
     controller: str = "4wisd-dyc"
@@ -126,7 +133,8 @@ class Setup:
     n_scenarios: int = 8
     seed: int = 0
     range_factor: float = 10.0
-    qp_tol: float | None = None
+    qp_tol: float | None = 1e-8
+    float64: bool = True
     surrogate: SurrogateConfig = SurrogateConfig()
 
     def __post_init__(self):
@@ -297,18 +305,24 @@ class Problem:
         self.compile_s[kind] = time.perf_counter() - t0
         return c
 
-    def forward(self, log_theta, which="train"):
-        """(J, aux) at ``log_theta`` on a scenario batch, as host floats / arrays."""
-        if self._fwd is None:
+    def prepare(self, kind):
+        """Compile the forward (``"fwd"``) or gradient (``"grad"``) function now, outside
+        any timed loop."""
+        if kind == "fwd" and self._fwd is None:
             self.log("compiling the closed loop (forward) ...")
             self._fwd = self._compile("fwd")
+        if kind == "grad" and self._vg is None:
+            self.log("compiling the closed loop's gradient (a minute or two) ...")
+            self._vg = self._compile("grad")
+
+    def forward(self, log_theta, which="train"):
+        """(J, aux) at ``log_theta`` on a scenario batch, as host floats / arrays."""
+        self.prepare("fwd")
         j, aux = self._fwd(jnp.asarray(log_theta, jnp.result_type(float)), self.scens[which])
         return float(j), jax.tree.map(np.asarray, aux)
 
     def value_and_grad(self, log_theta):
-        if self._vg is None:
-            self.log("compiling the closed loop's gradient (a minute or two) ...")
-            self._vg = self._compile("grad")
+        self.prepare("grad")
         (j, aux), g = self._vg(jnp.asarray(log_theta, jnp.result_type(float)),
                                self.scens["train"])
         return float(j), jax.tree.map(np.asarray, aux), np.asarray(g, np.float64)
@@ -333,6 +347,8 @@ def run_gradient(prob: Problem, out_dir, steps: int, budget_s: float | None, lr:
     import optax
     from tqdm.auto import tqdm
 
+    from jax4wis import bayesopt as bo
+
     os.makedirs(out_dir, exist_ok=True)
     hist_path, state_path = os.path.join(out_dir, "history.jsonl"), os.path.join(out_dir,
                                                                                   "state.npz")
@@ -352,6 +368,8 @@ def run_gradient(prob: Problem, out_dir, steps: int, budget_s: float | None, lr:
         hist = []
     _rewrite_jsonl(hist_path, hist)
     elapsed = hist[-1]["elapsed_s"] if hist else 0.0
+    if len(hist) < steps and (budget_s is None or elapsed < budget_s):
+        prob.prepare("grad")
     bar = tqdm(total=steps, initial=len(hist), disable=not progress, desc="gradient",
                unit="step")
     try:
@@ -374,7 +392,6 @@ def run_gradient(prob: Problem, out_dir, steps: int, budget_s: float | None, lr:
             row["elapsed_s"] = elapsed
             # the row first, then the state it leads to: a crash between the two
             # repeats this step on resume (the history is cut to the state's count)
-            from jax4wis import bayesopt as bo
             bo.append_log(hist_path, row)
             hist.append(row)
             leaves = jax.tree.leaves(state)
@@ -415,6 +432,7 @@ def run_bayes(prob: Problem, out_dir, trials: int, budget_s: float | None,
     hist = _read_jsonl(hist_path)[:len(opt.trials)]
     _rewrite_jsonl(hist_path, hist)
     elapsed = hist[-1]["elapsed_s"] if hist else 0.0
+    prob.prepare("fwd")
     bar = tqdm(total=trials, initial=len(hist), disable=not progress, desc="GP-EI",
                unit="trial")
     start = _theta_dict(np.log(prob.x0))
@@ -459,13 +477,7 @@ def held_out(prob: Problem, theta_dict: dict) -> dict:
     return out
 
 
-def _load_setup(d: dict) -> Setup:
-    d = dict(d)
-    d["surrogate"] = SurrogateConfig(**d.get("surrogate", {}))
-    return Setup(**d)
-
-
-def tune(out, setup: Setup = Setup(), methods=METHODS, steps: int = 40, trials: int = 150,
+def tune(out, setup: Setup = Setup(), methods=METHODS, steps: int = 100, trials: int = 150,
          budget_s: float | None = 300.0, lr: float = 0.05, progress=True, log=print,
          lstm_est=None, problem: "Problem | None" = None) -> dict:
     """Tune by each of ``methods`` into the run folder ``out`` (resumable: the same
@@ -493,6 +505,12 @@ def tune(out, setup: Setup = Setup(), methods=METHODS, steps: int = 40, trials: 
         _json_write(setup_path, want)
     if problem is not None and problem.setup != setup:
         raise ValueError("problem: made for another setup")
+    with jax.enable_x64(setup.float64):
+        return _tune(out, setup, methods, steps, trials, budget_s, lr, progress, log, lstm_est,
+                     problem)
+
+
+def _tune(out, setup, methods, steps, trials, budget_s, lr, progress, log, lstm_est, problem):
     prob = Problem(setup, lstm_est=lstm_est, log=log) if problem is None else problem
     _json_write(os.path.join(out, "scenarios.json"), prob.specs)
     for m in methods:

@@ -489,9 +489,6 @@ def tune(out, setup: Setup = Setup(), methods=METHODS, steps: int = 100, trials:
         raise ValueError(f"methods: from {METHODS}, got {list(methods)}")
     if steps < 1 or trials < 1 or (budget_s is not None and not budget_s > 0):
         raise ValueError("need steps >= 1, trials >= 1 and budget_s > 0")
-    if setup.estimator == "lstm" and lstm_est is None and problem is None:
-        from jax4wis import lstm
-        lstm_est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)
     os.makedirs(out, exist_ok=True)
     setup_path = os.path.join(out, "setup.json")
     want = {"format": FORMAT, "setup": setup.to_json()}
@@ -505,6 +502,12 @@ def tune(out, setup: Setup = Setup(), methods=METHODS, steps: int = 100, trials:
         _json_write(setup_path, want)
     if problem is not None and problem.setup != setup:
         raise ValueError("problem: made for another setup")
+    if setup.estimator == "lstm" and lstm_est is None and problem is None:
+        from jax4wis import lstm
+        lstm_est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)
+        if setup.float64:   # the network then runs in float64 too (it computes in its
+            with jax.enable_x64(True):   # weights' dtype)
+                lstm_est = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), lstm_est)
     with jax.enable_x64(setup.float64):
         return _tune(out, setup, methods, steps, trials, budget_s, lr, progress, log, lstm_est,
                      problem)

@@ -546,7 +546,8 @@ def load(path):
         state = serialization.msgpack_restore(blob)
     except Exception as e:  # msgpack raises several unrelated types on garbage
         raise ValueError(f"{w_path}: corrupt (cannot decode msgpack: {e})") from None
-    template = jax.eval_shape(lambda: init(jax.random.key(0), config))  # shapes only
+    with jax.enable_x64(False):  # the stored (float32) layout, also when x64 is on
+        template = jax.eval_shape(lambda: init(jax.random.key(0), config))  # shapes only
     want = {"params": template.params, "norm": serialization.to_state_dict(template.norm)}
     try:
         ok = _shapes(state) == _shapes(want)

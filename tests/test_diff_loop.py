@@ -104,7 +104,7 @@ def test_soft_qp_implicit_gradient_matches_finite_differences():
 
 # one compiled closed loop (float64, 0.5 s, two scenarios) serves the gradient check
 # and the tuning-run tests below: its gradient takes a minute to compile
-SETUP = ct.Setup(seconds=0.5, n_scenarios=2, qp_tol=1e-8)
+SETUP = ct.Setup(seconds=0.5, n_scenarios=2, qp_tol=1e-8, estimator="lstm")
 SPECS = [{"mu_low": 0.3, "patch_x0_m": 5.0, "patch_x1_m": 40.0, "speed_kmh": 80.0,
           "obstacle_x_m": 15.0, "noise_seed": 0},
          {"mu_low": 0.5, "patch_x0_m": 8.0, "patch_x1_m": 30.0, "speed_kmh": 70.0,
@@ -113,9 +113,15 @@ SPECS = [{"mu_low": 0.3, "patch_x0_m": 5.0, "patch_x1_m": 40.0, "speed_kmh": 80.
 
 @pytest.fixture(scope="module")
 def problem():
-    """A tuning Problem on the two scenarios above (training and held-out), float64."""
+    """A tuning Problem on the two scenarios above (training and held-out), float64,
+    with the shipped LSTM estimating the tire forces (its weights cast to float64, so
+    the whole loop runs in float64)."""
+    from jax4wis import lstm
+
     with jax.enable_x64(True):
-        prob = ct.Problem(SETUP, log=lambda *a: None)
+        est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)   # float32 on disk
+        est = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), est)
+        prob = ct.Problem(SETUP, lstm_est=est, log=lambda *a: None)
         prob.specs = {"train": SPECS, "held_out": SPECS[::-1]}
         prob.scens = {k: ct.scenarios(v) for k, v in prob.specs.items()}
         yield prob
@@ -124,8 +130,8 @@ def problem():
 def test_closed_loop_gradient_matches_finite_differences(problem):
     """Gradient of the tuning surrogate over 0.5 s of two friction scenarios (obstacle
     15-18 m ahead: the APF swerves, steer-rate bounds bind, the DYC acts) with respect
-    to the eight controller parameters, through plant, MPC (implicit QP gradient) and
-    DYC: each component against a central difference, float64.
+    to the eight controller parameters, through plant, LSTM estimator, MPC (implicit
+    QP gradient) and DYC: each component against a central difference, float64.
 
     The QPs are solved to 1e-8 here. At the loop's default tolerance (1e-3) some end
     unpolished, and the implicit gradient (of the exact QP solutions) then differs from

@@ -247,8 +247,6 @@ def _build_parser():
                     help="training scenarios, and as many held-out ones (default 8)")
     tc.add_argument("--seconds", type=_positive("horizon"), default=4.0,
                     help="closed-loop horizon per scenario [s] (default 4)")
-    tc.add_argument("--controller", choices=("fws", "4wis", "4wisd-dyc"),
-                    default="4wisd-dyc", help="controller (default 4wisd-dyc)")
     tc.add_argument("--estimator", choices=("oracle", "none", "ekf", "lstm"), default="oracle",
                     help="tire forces the controllers get (default oracle; lstm: the "
                     "shipped weights)")
@@ -257,8 +255,9 @@ def _build_parser():
     tc.add_argument("--trials", type=_count, default=150,
                     help="Bayesian trials (the first at the start; default 150)")
     tc.add_argument("--budget-s", type=_positive("budget"), default=300.0,
-                    help="wall-time budget per method [s], compilation excluded (default "
-                    "300); a method stops at its count or its budget, whichever comes first")
+                    help="wall-time budget per method [s], compilation excluded, summed over "
+                    "resumes (default 300); a method stops at its count or its budget, "
+                    "whichever comes first: raise them to continue a finished run")
     tc.add_argument("--lr", type=_positive("learning rate"), default=0.05,
                     help="Adam step size on the log-parameters (default 0.05)")
     tc.add_argument("--range-factor", type=_positive("range factor"), default=10.0,
@@ -337,14 +336,17 @@ def _cmd_tune_controller(a):
 
     if not a.range_factor > 1.0:
         raise UsageError(f"--range-factor must be > 1, got {a.range_factor:g}")
-    setup = ct.Setup(controller=a.controller, estimator=a.estimator, seconds=a.seconds,
-                     n_scenarios=a.scenarios, seed=a.seed, range_factor=a.range_factor)
-    methods = ct.METHODS if a.method == "both" else (a.method,)
     try:
+        setup = ct.Setup(estimator=a.estimator, seconds=a.seconds, n_scenarios=a.scenarios,
+                         seed=a.seed, range_factor=a.range_factor)
+        methods = ct.METHODS if a.method == "both" else (a.method,)
         s = ct.tune(a.out, setup, methods, steps=a.steps, trials=a.trials,
                     budget_s=a.budget_s, lr=a.lr, progress=not a.no_progress)
-    except ValueError as err:  # a resume with other settings, bad numbers
+    except ValueError as err:  # a resume with other settings, bad numbers, corrupt folder
         raise UsageError(str(err)) from None
+    except FloatingPointError as err:
+        print(f"jax4wis tune-controller: error: {err}", file=sys.stderr)
+        return 1
     print(ct.report(s))
     print(f"tune-controller: -> {a.out}/summary.json, tuning.png, report.md")
     return 0
@@ -650,6 +652,7 @@ def main(argv=None):
         from jax4wis import train_cli
         return train_cli.main(argv[1:])
     parser = _build_parser()
+    a = None
     try:
         a = parser.parse_args(argv)
         return {"open-loop": _cmd_open_loop, "generate": _cmd_generate,
@@ -663,7 +666,11 @@ def main(argv=None):
         print(msg.splitlines()[0], file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("jax4wis: interrupted; no output written", file=sys.stderr)
+        if getattr(a, "command", None) in ("tune", "tune-controller"):
+            print(f"jax4wis {a.command}: interrupted; the same command resumes from "
+                  f"{a.out}", file=sys.stderr)
+        else:
+            print("jax4wis: interrupted; no output written", file=sys.stderr)
         return 130
     except RuntimeError as e:  # e.g. a simulation that went non-finite: nothing was written
         print(f"jax4wis: error: {str(e).splitlines()[0]}; no output written", file=sys.stderr)

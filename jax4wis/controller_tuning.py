@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from jax4wis import apf, closed_loop, dyc, metrics, mpc, units
+from jax4wis import apf, closed_loop, dyc, mpc, qp, units
 from jax4wis.params import RoadParams, VehicleParams
 
 PARAM_NAMES = ("q_phi", "q_y", "r", "eta", "k1", "k2", "phi", "tau_r")
@@ -118,7 +118,8 @@ class Setup:
       surrogate: the metric.
 
     Why float64 and QPs to 1e-8 by default: the gradient is that of the exact QP
-    solutions. Measured on the default 8 scenarios x 4 s (``tests`` and the note): in
+    solutions. Measured on the default 8 scenarios x 4 s (README, "Tuning the
+    controllers"): in
     float32 with the loop's 1e-3 QP tolerance the gradient's norm was 62 while the
     surrogate's actual slope along it was under 1 (and the surrogate rose along -g):
     unconverged or unpolished QPs and float32 rounding make J rough at the scale of
@@ -138,12 +139,16 @@ class Setup:
     surrogate: SurrogateConfig = SurrogateConfig()
 
     def __post_init__(self):
-        if self.controller not in closed_loop.CONTROLLERS:
-            raise ValueError(f"controller: one of {closed_loop.CONTROLLERS}")
+        if self.controller != "4wisd-dyc":
+            raise ValueError(f"controller: the tuned numbers are the MPC's and the DYC's, "
+                             f"so 4wisd-dyc only (got {self.controller!r}: the DYC gains "
+                             "would do nothing)")
         if self.estimator not in closed_loop.ESTIMATORS:
             raise ValueError(f"estimator: one of {closed_loop.ESTIMATORS}")
-        if not self.seconds > 0 or not self.n_scenarios >= 1 or not self.range_factor > 1:
-            raise ValueError("need seconds > 0, n_scenarios >= 1 and range_factor > 1")
+        if not self.seconds >= 0.05 or not self.n_scenarios >= 1 or not self.range_factor > 1:
+            raise ValueError(f"need seconds >= 0.05 (a few control steps), n_scenarios >= 1 "
+                             f"and range_factor > 1; got {self.seconds}, {self.n_scenarios}, "
+                             f"{self.range_factor}")
 
     def to_json(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -227,6 +232,8 @@ def make_objective(setup: Setup, params: VehicleParams | None = None, lstm_est=N
         wy = (log.y[:, None] + params.wheel_x * jnp.sin(log.psi)[:, None]
               + params.wheel_y * jnp.cos(log.psi)[:, None])
         t["left_road"] = jnp.any(wy < scen.scene.edge_right) | jnp.any(wy > scen.scene.edge_left)
+        # steps whose QP did not converge (the MPC held its input; no gradient from them)
+        t["qp_failures"] = jnp.sum(log.qp_status != qp.SOLVED)
         return combine(t, sc), t
 
     def objective(log_theta, scens):
@@ -262,7 +269,13 @@ def _read_jsonl(path) -> list:
     lines = text.splitlines(keepends=True)
     if lines and not lines[-1].endswith("\n"):
         lines = lines[:-1]
-    return [json.loads(ln) for ln in lines]
+    out = []
+    for k, ln in enumerate(lines):
+        try:
+            out.append(json.loads(ln))
+        except json.JSONDecodeError:
+            raise ValueError(f"{path}: line {k + 1} is not JSON (corrupt run folder)") from None
+    return out
 
 
 def _rewrite_jsonl(path, rows):
@@ -289,6 +302,10 @@ class Problem:
         self.scens = {k: scenarios(v) for k, v in self.specs.items()}
         self.x0 = np.asarray(ControllerParams.default().vector(), np.float64)
         self.lo, self.hi = log_bounds(self.x0, setup.range_factor)
+        # the yaw-rate lag is Euler-discretised: below one control period it would
+        # overshoot (dt / tau_r > 1); at it the lag vanishes
+        i = PARAM_NAMES.index("tau_r")
+        self.lo[i] = max(self.lo[i], math.log(loop_config(setup).plant.control_dt))
         self.objective = make_objective(setup, lstm_est=lstm_est)
         self._fwd = self._vg = None
         self.compile_s = {}
@@ -336,32 +353,55 @@ _TERMS = ("departure_m", "beta_rms_rad", "steer_rate_rms_rad_s", "mz_rms_Nm")
 
 
 def _summ(j, aux) -> dict:
-    return {"J": j, **{k: float(np.mean(aux[k])) for k in _TERMS}}
+    return {"J": j, **{k: float(np.mean(aux[k])) for k in _TERMS},
+            "qp_failures": int(np.sum(aux["qp_failures"]))}
+
+
+def _save_state(path, **arrays):
+    tmp = path + ".tmp.npz"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def run_gradient(prob: Problem, out_dir, steps: int, budget_s: float | None, lr: float,
                  progress=True) -> list:
     """Adam on the log-parameters; ``steps`` gradient evaluations (the first at the
-    start), or fewer when ``budget_s`` of wall time (compilation excluded) is spent.
-    Resumes from ``out_dir/state.npz``. Returns the history rows."""
+    start), or fewer when ``budget_s`` of wall time (compilation excluded, summed over
+    resumes) is spent. A non-finite evaluation steps back halfway to the last finite
+    point and halves the step size. Resumes from ``out_dir/state.npz`` (a resume must
+    use the same ``lr``). Returns the history rows."""
     import optax
     from tqdm.auto import tqdm
 
     from jax4wis import bayesopt as bo
 
     os.makedirs(out_dir, exist_ok=True)
-    hist_path, state_path = os.path.join(out_dir, "history.jsonl"), os.path.join(out_dir,
-                                                                                  "state.npz")
+    hist_path, state_path = (os.path.join(out_dir, n) for n in ("history.jsonl", "state.npz"))
     opt = optax.chain(optax.clip_by_global_norm(1.0),
                       optax.inject_hyperparams(optax.adam)(learning_rate=lr))
     theta = np.log(prob.x0)
+    theta_ok = theta.copy()   # the last point whose evaluation was finite
     state = opt.init(jnp.asarray(theta))
     hist = _read_jsonl(hist_path)
     if hist and os.path.exists(state_path):
-        with np.load(state_path) as z:
-            n_done = int(z["step"])
-            leaves = [z[f"leaf{i}"] for i in range(int(z["n_leaves"]))]
-            theta = np.asarray(z["theta"], np.float64)
+        try:
+            with np.load(state_path) as z:
+                n_done, lr0 = int(z["step"]), float(z["lr0"])
+                leaves = [z[f"leaf{i}"] for i in range(int(z["n_leaves"]))]
+                theta = np.asarray(z["theta"], np.float64)
+                theta_ok = np.asarray(z["theta_ok"], np.float64)
+        except Exception as e:  # noqa: BLE001 (zip, key and value errors alike)
+            raise ValueError(f"{state_path}: unreadable ({type(e).__name__}: {e}); "
+                             "remove the gradient/ folder to start it again") from None
+        if lr0 != lr:
+            raise ValueError(f"{out_dir} was run with --lr {lr0:g}; resume with the same, "
+                             "or use another --out")
+        if n_done > len(hist):
+            raise ValueError(f"{state_path}: {n_done} steps, but {hist_path} has "
+                             f"{len(hist)} rows (corrupt run folder)")
         state = jax.tree.unflatten(jax.tree.structure(state), [jnp.asarray(v) for v in leaves])
         hist = hist[:n_done]
     else:
@@ -377,17 +417,23 @@ def run_gradient(prob: Problem, out_dir, steps: int, budget_s: float | None, lr:
             t0 = time.perf_counter()
             j, aux, g = prob.value_and_grad(theta)
             ok = math.isfinite(j) and _finite(g)
+            hp = state[1].hyperparams
             row = {"step": len(hist), "theta": _theta_dict(theta), "finite": ok,
                    **(_summ(j, aux) if ok else {"J": None}),
                    "grad_norm": float(np.linalg.norm(g)) if ok else None,
-                   "lr": float(state[1].hyperparams["learning_rate"])}
+                   "lr": float(hp["learning_rate"])}
             if ok:
+                theta_ok = theta
                 upd, state = opt.update(jnp.asarray(g), state)
                 theta = np.clip(theta + np.asarray(upd, np.float64), prob.lo, prob.hi)
+            elif np.array_equal(theta, theta_ok):
+                raise FloatingPointError(
+                    f"the closed loop is not finite at {_theta_dict(theta)} (the start or "
+                    "the last finite point): nothing to step back to")
             else:
-                # a non-finite loss or gradient: stay, and halve the step size
-                state[1].hyperparams["learning_rate"] = 0.5 * state[1].hyperparams[
-                    "learning_rate"]
+                # step back halfway to the last finite point, with half the step size
+                theta = theta_ok + 0.5 * (theta - theta_ok)
+                hp["learning_rate"] = 0.5 * hp["learning_rate"]
             elapsed += time.perf_counter() - t0
             row["elapsed_s"] = elapsed
             # the row first, then the state it leads to: a crash between the two
@@ -395,10 +441,9 @@ def run_gradient(prob: Problem, out_dir, steps: int, budget_s: float | None, lr:
             bo.append_log(hist_path, row)
             hist.append(row)
             leaves = jax.tree.leaves(state)
-            np.savez(state_path + ".tmp.npz", step=len(hist), theta=theta,
-                     n_leaves=len(leaves), **{f"leaf{i}": np.asarray(v)
-                                              for i, v in enumerate(leaves)})
-            os.replace(state_path + ".tmp.npz", state_path)
+            _save_state(state_path, step=len(hist), theta=theta, theta_ok=theta_ok, lr0=lr,
+                        n_leaves=len(leaves),
+                        **{f"leaf{i}": np.asarray(v) for i, v in enumerate(leaves)})
             bar.update(1)
             bar.set_postfix_str(f"J={j:.4g}" if ok else "non-finite")
     finally:
@@ -417,7 +462,8 @@ def run_bayes(prob: Problem, out_dir, trials: int, budget_s: float | None,
               progress=True) -> list:
     """GP-EI (``jax4wis.bayesopt``) on the same surrogate; the first trial is the
     starting point, then the optimiser's own. Elapsed time includes its proposals.
-    Resumes from ``out_dir/trials.jsonl``. Returns the history rows."""
+    ``budget_s`` is summed over resumes. Resumes from ``out_dir/trials.jsonl``. Returns
+    the history rows."""
     from tqdm.auto import tqdm
 
     from jax4wis import bayesopt as bo
@@ -447,12 +493,14 @@ def run_bayes(prob: Problem, out_dir, trials: int, budget_s: float | None,
                              reason=None if ok else "non-finite surrogate",
                              wall_s=time.perf_counter() - t0)
             elapsed += time.perf_counter() - t0
-            bo.append_log(log_path, trial.to_json())
             row = {"step": trial.index, "theta": _theta_dict(theta), "finite": ok,
                    **(_summ(j, aux) if ok else {"J": None}), "phase": trial.phase,
                    "elapsed_s": elapsed}
+            # the row first, then the optimiser's log: a crash between the two repeats
+            # this trial on resume (the history is cut to the log's trials)
             bo.append_log(hist_path, row)
             hist.append(row)
+            bo.append_log(log_path, trial.to_json())
             bar.update(1)
             b = opt.best
             bar.set_postfix_str("" if b is None else f"best={b.value:.4g}")
@@ -493,11 +541,18 @@ def tune(out, setup: Setup = Setup(), methods=METHODS, steps: int = 100, trials:
     setup_path = os.path.join(out, "setup.json")
     want = {"format": FORMAT, "setup": setup.to_json()}
     if os.path.exists(setup_path):
-        with open(setup_path) as f:
-            have = json.load(f)
+        try:
+            with open(setup_path) as f:
+                have = json.load(f)
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{setup_path}: unreadable ({e})") from None
         if have != want:
-            raise ValueError(f"{out} holds a run with another setup ({have.get('setup')}); "
-                             "use another --out, or the same options to resume")
+            old_s = have.get("setup", {}) if isinstance(have, dict) else {}
+            diff = sorted(k for k in set(old_s) | set(want["setup"])
+                          if old_s.get(k) != want["setup"].get(k))
+            raise ValueError(f"{out} holds a run with another setup (differs in "
+                             f"{', '.join(diff) or 'format'}); use another --out, or the "
+                             "same options to resume")
     else:
         _json_write(setup_path, want)
     if problem is not None and problem.setup != setup:
@@ -550,7 +605,14 @@ def summarise(prob: Problem, out) -> dict:
             "best": None if b is None else {"step": b["step"], "theta": b["theta"],
                                             "train": {k: b[k] for k in ("J",) + _TERMS},
                                             "held_out": held_out(prob, b["theta"])}}
-    s["compile_s"] = dict(prob.compile_s)
+    # compile times of this process, else those of the run's earlier summary
+    prev = {}
+    try:
+        with open(os.path.join(out, "summary.json")) as f:
+            prev = json.load(f).get("compile_s", {})
+    except (OSError, ValueError):
+        pass
+    s["compile_s"] = {**prev, **prob.compile_s}
     return s
 
 

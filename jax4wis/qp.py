@@ -394,18 +394,22 @@ def _kkt_residual(sol, P, q, A, l, u, kappa, soft, x_scale, lam_scale, maxiter):
 
 
 def _ridge_lu(matvec, b):
-    """Solve ``matvec(x) = b`` (b = (z part, dual part)) densely, with a relative ridge
-    of sqrt(machine eps) on the dual block's diagonal (see above)."""
+    """Solve ``matvec(x) = b`` (b = (z part, dual part)) densely, with a ridge on the
+    dual block's diagonal (see above) of sqrt(machine eps) in each row's own units:
+    r_i = sqrt(eps) |A_i|^2 / c, with |A_i| read off the stationarity rows' column of
+    row i and c the mean of the cost block's diagonal, so that the bias it puts on the
+    gradient stays about sqrt(eps) relative whatever the units of the QP."""
     bz, bl = b
     n, m = bz.shape[0], bl.shape[0]
     flat = lambda t: jnp.concatenate([t[0], t[1]])  # noqa: E731
     eye = jnp.eye(n + m, dtype=bz.dtype)
-    cols = jax.vmap(lambda e: flat(matvec((e[:n], e[n:]))))(eye)   # rows of M'
+    # matvec is the transposed Jacobian's product: cols[i] = M' e_i, so cols = M
+    cols = jax.vmap(lambda e: flat(matvec((e[:n], e[n:]))))(eye)
     mat = cols.T
-    scale = jnp.max(jnp.abs(mat))
-    ridge = jnp.sqrt(jnp.finfo(bz.dtype).eps) * scale
-    mat = mat - ridge * jnp.diag(jnp.concatenate([jnp.zeros(n, bz.dtype),
-                                                  jnp.ones(m, bz.dtype)]))
+    c = jnp.maximum(jnp.mean(jnp.abs(jnp.diag(mat)[:n])), jnp.finfo(bz.dtype).tiny)
+    rn2 = jnp.sum(mat[n:, :n] ** 2, axis=1) + jnp.sum(mat[:n, n:] ** 2, axis=0)
+    ridge = jnp.sqrt(jnp.finfo(bz.dtype).eps) * jnp.maximum(rn2, 1e-30) / c
+    mat = mat - jnp.diag(jnp.concatenate([jnp.zeros(n, bz.dtype), ridge]))
     x = jnp.linalg.solve(mat, flat(b))
     return x[:n], x[n:]
 
@@ -417,7 +421,9 @@ def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=10
     (the block comment above); ``dual`` and the rest carry none. Same arguments and
     result as ``solve``. Where a QP did not converge its gradient is that of the
     returned point's active set, i.e. meaningless: callers that hold a previous input
-    on ``status != SOLVED`` (``mpc.step``) take no gradient from it.
+    on ``status != SOLVED`` (``mpc.step``) take no gradient from it. A soft row with a
+    linear penalty (w1 > 0) held exactly at its bound is differentiated as if free
+    (its subgradient is not part of the conditions): the MPC's soft rows have w1 = 0.
     """
     from jaxopt.implicit_diff import custom_root
 

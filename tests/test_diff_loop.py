@@ -129,7 +129,7 @@ def problem():
 
 def test_closed_loop_gradient_matches_finite_differences(problem):
     """Gradient of the tuning surrogate over 0.5 s of two friction scenarios (obstacle
-    15-18 m ahead: the APF swerves, steer-rate bounds bind, the DYC acts) with respect
+    15-18 m ahead, so the APF reference swerves; low-mu patches) with respect
     to the eight controller parameters, through plant, LSTM estimator, MPC (implicit
     QP gradient) and DYC: each component against a central difference, float64.
 
@@ -140,6 +140,7 @@ def test_closed_loop_gradient_matches_finite_differences(problem):
     theta = np.log(problem.x0)
     j, aux, grad = problem.value_and_grad(theta)
     assert np.all(np.isfinite(grad)) and np.isfinite(j)
+    assert int(np.sum(aux["qp_failures"])) == 0
     h = 1e-5
     fd = np.array([(problem.forward(theta + h * e)[0] - problem.forward(theta - h * e)[0])
                    / (2 * h) for e in np.eye(theta.size)])
@@ -180,12 +181,11 @@ def test_tuning_run_records_resumes_and_reports(problem, tmp_path):
             assert os.path.getsize(os.path.join(out, f)) > 0
         with open(os.path.join(out, "summary.json")) as f:
             assert json.load(f)["methods"]["bayes"]["evaluations"] == 3
-        # resume: more steps and trials continue the same runs
+        # resume: more steps and trials continue the same runs (earlier rows untouched)
         ct.tune(out, SETUP, ct.METHODS, steps=3, trials=4, **kw)
         for m, n in (("gradient", 3), ("bayes", 4)):
             h2 = ct._read_jsonl(os.path.join(out, m, "history.jsonl"))
-            assert len(h2) == n and [r["theta"] for r in h2[:n - 1]] == \
-                [r["theta"] for r in hist[m]]
+            assert len(h2) == n and h2[:n - 1] == hist[m]
         with pytest.raises(ValueError, match="another setup"):
             ct.tune(out, dataclasses.replace(SETUP, seconds=0.4), ct.METHODS, steps=1,
                     trials=1, **{**kw, "problem": None})
@@ -200,3 +200,56 @@ def test_cli_refuses_bad_numbers_in_one_line(tmp_path, capsys):
     assert "range-factor" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
     assert cli.main(["tune-controller", "--out", str(out), "--steps", "0"]) == 2
+
+
+class _Quadratic:
+    """A stand-in for ``controller_tuning.Problem`` (no closed loop): J = |theta - t|^2,
+    not finite where theta[0] > 0.12 (log units), to exercise the gradient loop."""
+
+    def __init__(self):
+        self.x0 = np.ones(8)
+        self.lo, self.hi = ct.log_bounds(self.x0, 10.0)
+        self.target = np.full(8, 0.5)
+        self.calls = 0
+
+    def prepare(self, kind):
+        pass
+
+    def value_and_grad(self, theta):
+        self.calls += 1
+        aux = {k: np.zeros(1) for k in ct._TERMS} | {"qp_failures": np.zeros(1)}
+        if theta[0] > 0.12:
+            return float("nan"), aux, np.full(8, np.nan)
+        return float(np.sum((theta - self.target) ** 2)), aux, 2 * (theta - self.target)
+
+
+def test_gradient_loop_steps_back_from_non_finite_points(tmp_path):
+    hist = ct.run_gradient(_Quadratic(), str(tmp_path), steps=8, budget_s=None, lr=0.05,
+                           progress=False)
+    bad = [i for i, r in enumerate(hist) if not r["finite"]]
+    assert bad, "the NaN region was never reached"
+    i = bad[0]
+    before, after = hist[i - 1]["theta"]["q_phi"], hist[i + 1]["theta"]["q_phi"]
+    failed = hist[i]["theta"]["q_phi"]
+    assert np.log(after) == pytest.approx(0.5 * (np.log(before) + np.log(failed)))
+    assert hist[i + 1]["lr"] == pytest.approx(0.5 * hist[i]["lr"])
+    assert all(np.log(r["theta"]["q_phi"]) <= 0.12 for r in hist if r["finite"])
+
+
+def test_gradient_loop_resume_equals_an_uninterrupted_run(tmp_path):
+    """3 steps, a crash after a row was written but before its state (a torn extra row),
+    then a resume to 6: the same rows as 6 steps in one go (Adam's moments restored)."""
+    import os
+
+    q = _Quadratic()
+    q.target = np.full(8, -0.4)   # stay in the finite region
+    whole = ct.run_gradient(q, str(tmp_path / "a"), 6, None, 0.05, progress=False)
+    part = tmp_path / "b"
+    ct.run_gradient(q, str(part), 3, None, 0.05, progress=False)
+    with open(os.path.join(part, "history.jsonl"), "a") as f:
+        f.write('{"step": 3, "theta": {}, "finite": true, "J": 0.0, "elapsed_s": 1.0}\n')
+    resumed = ct.run_gradient(q, str(part), 6, None, 0.05, progress=False)
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in rows]  # noqa: E731
+    assert strip(resumed) == strip(whole)
+    with pytest.raises(ValueError, match="--lr"):
+        ct.run_gradient(q, str(part), 7, None, 0.1, progress=False)

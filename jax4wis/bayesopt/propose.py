@@ -55,6 +55,7 @@ class BOConfig:
     local_lr: float = 0.03
     mixed_rounds: int = 3
     int_grid: int = 32
+    local_method: str = "adam"
     gp: gp.GPConfig = gp.GPConfig()
 
     def __post_init__(self):
@@ -142,10 +143,43 @@ def _local_search(score, u0, space: Space, cfg: BOConfig):
         (u_last, _, u_best, f_best), _ = jax.lax.scan(body, init, None, length=steps)
         return jnp.where(score(u_last) > f_best, u_last, u_best)
 
+    def ascend_lbfgs(u):
+        # L-BFGS on the logit of the continuous columns (the box is open: the logit
+        # keeps every iterate inside), integer columns held; the best point is kept
+        eps = 1e-9
+        fixed = u
+
+        def to_u(z):
+            return jnp.where(cont > 0, jax.nn.sigmoid(z), fixed)
+
+        def neg(z):
+            v = score(to_u(z))
+            return -jnp.where(jnp.isfinite(v), v, -1e30)
+
+        opt = optax.lbfgs(memory_size=10)
+        vg = optax.value_and_grad_from_state(neg)
+        z0 = jnp.log(jnp.clip(u, eps, 1 - eps)) - jnp.log1p(-jnp.clip(u, eps, 1 - eps))
+
+        def body(carry, _):
+            z, state, z_best, f_best = carry
+            f, g = vg(z, state=state)
+            better = f < f_best
+            z_best = jnp.where(better, z, z_best)
+            f_best = jnp.where(better, f, f_best)
+            g = jnp.where(jnp.isfinite(g), g, 0.0) * cont
+            upd, state = opt.update(g, state, z, value=f, grad=g, value_fn=neg)
+            return (z + upd, state, z_best, f_best), None
+
+        init = (z0, opt.init(z0), z0, jnp.asarray(jnp.inf, u.dtype))
+        (z_last, _, z_best, f_best), _ = jax.lax.scan(body, init, None, length=steps)
+        z = jnp.where(neg(z_last) < f_best, z_last, z_best)
+        # never worse than the start
+        return jnp.where(score(to_u(z)) >= score(u), to_u(z), u)
+
     u = u0
     for _ in range(rounds):
         if steps:
-            u = ascend(u)
+            u = ascend_lbfgs(u) if cfg.local_method == "lbfgs" else ascend(u)
         for i, a, b, lo, hi, lg in ints:
             cand_u = _int_candidates(u[i], a, b, lo, hi, lg, cfg.int_grid)
             pts = jnp.broadcast_to(u, (cand_u.shape[0], u.shape[0])).at[:, i].set(cand_u)

@@ -123,6 +123,7 @@ class Posterior(NamedTuple):
     mask: jax.Array   # (N,) bool
     chol: jax.Array   # (N, N) lower Cholesky factor of K + s_n^2 I (padded: identity)
     alpha: jax.Array  # (N,) K^-1 y
+    chol_inv: jax.Array  # (N, N) its inverse: predictions are then matmuls only
 
 
 def matern52(x1, x2, lengthscale, signal_var):
@@ -257,11 +258,18 @@ def fit(key, data: GPData, cfg: GPConfig, warm=None):
 
 
 def posterior(p: GPParams, data: GPData) -> Posterior:
-    """Factorise K once for many predictions."""
+    """Factorise K once for many predictions.
+
+    The factor's inverse is formed here so that ``predict`` needs no LAPACK call: the
+    acquisition's L-BFGS line search calls it inside a vmapped while loop, where a
+    batched triangular solve hung XLA:CPU at 256 training points (measured: the
+    129th proposal never returned)."""
     chol = jnp.linalg.cholesky(_gram(p, data))
     y = jnp.where(data.mask, data.y, 0.0)
+    n = chol.shape[-1]
+    chol_inv = jax.scipy.linalg.solve_triangular(chol, jnp.eye(n, dtype=chol.dtype), lower=True)
     return Posterior(p, data.x, data.mask, chol,
-                     jax.scipy.linalg.cho_solve((chol, True), y))
+                     jax.scipy.linalg.cho_solve((chol, True), y), chol_inv)
 
 
 def predict(post: Posterior, xq):
@@ -274,6 +282,6 @@ def predict(post: Posterior, xq):
     ks = matern52(xq, post.x, p.lengthscale, p.signal_var)
     ks = jnp.where(post.mask[None, :], ks, 0.0)
     mean = ks @ post.alpha
-    v = jax.scipy.linalg.solve_triangular(post.chol, ks.T, lower=True)
+    v = post.chol_inv @ ks.T
     var = p.signal_var - jnp.sum(v * v, axis=0)
     return mean, jnp.maximum(var, 1e-12 * p.signal_var)

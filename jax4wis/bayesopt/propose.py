@@ -6,7 +6,8 @@
 2. Score ``candidates`` (a scrambled Halton set, rotated by a random shift drawn from
    ``key``; integer columns at cell centres) and the incumbent by ln EI.
 3. Local search from the incumbent and the best candidates, vmapped over starts:
-   rounds of projected Adam ascent of ln EI on the continuous columns (integers held)
+   rounds of L-BFGS ascent of ln EI (on the logit of the continuous columns; projected
+   Adam as an option) on the continuous columns (integers held)
    alternating with a coordinate search over each integer column's values (all values
    when there are at most ``int_grid``, else an even grid of ``int_grid`` values plus
    the current value +- 1, 2, 4, ...), as Optuna's GP sampler alternates continuous and
@@ -40,8 +41,12 @@ class BOConfig:
       n_initial: quasi-random (scrambled Halton) trials before the GP takes over.
       n_candidates: quasi-random points scored per proposal.
       n_local_starts: local searches per proposal (incumbent + best candidates).
-      local_steps: projected Adam steps on the continuous columns per local search.
-      local_lr: [unit cube] initial Adam step (cosine decay to 1% of it).
+      local_steps: steps on the continuous columns per local search (per round).
+      local_method: "lbfgs" (default: L-BFGS with a zoom line search on the logit of the
+        continuous columns, which keeps iterates inside the box) or "adam" (projected
+        Adam, the earlier default, with ``local_lr``; measured: it stalled about 2e-3
+        from Hartmann6's optimum, L-BFGS reached 6e-5, bench/README.md).
+      local_lr: [unit cube] initial Adam step (cosine decay to 1% of it; "adam" only).
       mixed_rounds: continuous/integer alternations when both kinds are present.
       int_grid: integer columns with more values than this are searched on an even
         grid of this many values plus a neighbourhood of the current value.
@@ -51,11 +56,11 @@ class BOConfig:
     n_initial: int = 10
     n_candidates: int = 1024
     n_local_starts: int = 8
-    local_steps: int = 60
+    local_steps: int = 30
     local_lr: float = 0.03
     mixed_rounds: int = 3
     int_grid: int = 32
-    local_method: str = "adam"
+    local_method: str = "lbfgs"
     gp: gp.GPConfig = gp.GPConfig()
 
     def __post_init__(self):
@@ -68,6 +73,8 @@ class BOConfig:
             raise ValueError("n_local_starts must be <= n_candidates + 1")
         if self.local_steps < 0 or not self.local_lr > 0:
             raise ValueError("need local_steps >= 0 and local_lr > 0")
+        if self.local_method not in ("lbfgs", "adam"):
+            raise ValueError(f"local_method: 'lbfgs' or 'adam', got {self.local_method!r}")
         if not isinstance(self.gp, gp.GPConfig):
             raise ValueError("BOConfig.gp must be a GPConfig")
 

@@ -34,9 +34,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
-from jax4wis import apf, dyc, ekf, mpc, qp, rollout, sensors, vehicle
+from jax4wis import apf, dyc, ekf, mpc, qp, rollout, sensors, units, vehicle
 from jax4wis.params import WHEELS, PlantConfig, RoadParams, VehicleParams
 from jax4wis.vehicle import Command, VehicleState
 
@@ -158,6 +159,36 @@ def paper_scenario(speed=80.0 / 3.6, mu_low=0.2, patch=(45.0, 85.0), obstacle_x=
     return Scenario(road=RoadParams.patch(0.85, mu_low, *patch),
                     scene=apf.Scene(obstacle_x=jnp.asarray(obstacle_x, jnp.result_type(float))),
                     speed=jnp.asarray(speed, jnp.result_type(float)))
+
+
+def random_specs(n: int, seed: int, stream: int, mu_low, patch_start, patch_length,
+                 speed_kmh, obstacle_x) -> list[dict]:
+    """``n`` random friction scenarios as plain dicts (host-side, seeded by
+    ``[seed, stream]``): a full-width patch of friction ``mu_low`` (lo, hi) starting at
+    ``patch_start`` and ``patch_length`` long [m], ``speed_kmh``, an obstacle at
+    ``obstacle_x`` [m] in the lane, and a noise seed; every range is (lo, hi), drawn
+    uniformly in that order (``scenario_from_spec`` makes a Scenario of one)."""
+    rng = np.random.default_rng([seed, stream])
+    out = []
+    for _ in range(n):
+        x0 = float(rng.uniform(*patch_start))
+        out.append({"mu_low": float(rng.uniform(*mu_low)), "patch_x0_m": x0,
+                    "patch_x1_m": x0 + float(rng.uniform(*patch_length)),
+                    "speed_kmh": float(rng.uniform(*speed_kmh)),
+                    "obstacle_x_m": float(rng.uniform(*obstacle_x)),
+                    "noise_seed": int(rng.integers(0, 2**31 - 1))})
+    return out
+
+
+def scenario_from_spec(sp: dict, noise_gain=0.0, dtype=None) -> Scenario:
+    """The Scenario of one ``random_specs`` entry (mu 0.85 outside the patch)."""
+    f = jnp.result_type(float) if dtype is None else dtype
+    return Scenario(
+        road=RoadParams.patch(0.85, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
+        scene=apf.Scene(obstacle_x=jnp.asarray(sp["obstacle_x_m"], f)),
+        speed=jnp.asarray(units.kmh(sp["speed_kmh"]), f),
+        noise_seed=jnp.asarray(sp["noise_seed"], jnp.int32),
+        noise_gain=jnp.asarray(noise_gain, f))
 
 
 def _check_lstm(cfg: LoopConfig, lstm_est):

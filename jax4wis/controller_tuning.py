@@ -41,7 +41,7 @@ import numpy as np
 from flax import struct
 
 from jax4wis import apf, closed_loop, dyc, mpc, qp, units
-from jax4wis.params import RoadParams, VehicleParams
+from jax4wis.params import VehicleParams
 
 PARAM_NAMES = ("q_phi", "q_y", "r", "eta", "k1", "k2", "phi", "tau_r")
 METHODS = ("gradient", "bayes")
@@ -158,27 +158,15 @@ def scenario_specs(n: int, seed: int) -> list[dict]:
     """Random friction scenarios (host-side, seeded): a full-width patch of friction
     0.15-0.6 starting 15-35 m ahead and 20-50 m long, an obstacle in the lane 35-50 m
     ahead, 60-90 km/h."""
-    rng = np.random.default_rng([seed, 11])
-    out = []
-    for _ in range(n):
-        x0 = float(rng.uniform(15.0, 35.0))
-        out.append({"mu_low": float(rng.uniform(0.15, 0.6)), "patch_x0_m": x0,
-                    "patch_x1_m": x0 + float(rng.uniform(20.0, 50.0)),
-                    "speed_kmh": float(rng.uniform(60.0, 90.0)),
-                    "obstacle_x_m": float(rng.uniform(35.0, 50.0)),
-                    "noise_seed": int(rng.integers(0, 2**31 - 1))})
-    return out
+    return closed_loop.random_specs(n, seed, 11, mu_low=(0.15, 0.6), patch_start=(15.0, 35.0),
+                                    patch_length=(20.0, 50.0), speed_kmh=(60.0, 90.0),
+                                    obstacle_x=(35.0, 50.0))
 
 
 def scenarios(specs) -> closed_loop.Scenario:
     """A stacked Scenario batch of ``scenario_specs`` entries."""
-    f = jnp.result_type(float)
-    one = lambda sp: closed_loop.Scenario(  # noqa: E731
-        road=RoadParams.patch(0.85, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
-        scene=apf.Scene(obstacle_x=jnp.asarray(sp["obstacle_x_m"], f)),
-        speed=jnp.asarray(units.kmh(sp["speed_kmh"]), f),
-        noise_seed=jnp.asarray(sp["noise_seed"], jnp.int32))
-    return jax.tree.map(lambda *v: jnp.stack(v), *[one(sp) for sp in specs])
+    return jax.tree.map(lambda *v: jnp.stack(v),
+                        *[closed_loop.scenario_from_spec(sp) for sp in specs])
 
 
 def loop_config(setup: Setup) -> closed_loop.LoopConfig:

@@ -34,8 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import apf, closed_loop, dyc, metrics, mpc, units
-from jax4wis.params import WHEELS, RoadParams, VehicleParams
+from jax4wis import closed_loop, dyc, metrics, mpc
+from jax4wis.params import WHEELS, VehicleParams
 
 ESTIMATORS = ("none", "ekf", "lstm", "oracle")
 #: the paper's numbers we set ours beside (Section V)
@@ -108,24 +108,13 @@ def paper_scene(seed=0, noise_gain=1.0):
 
 def sweep_specs(n, seed):
     """Per-scenario settings of the Monte Carlo sweep (host-side, seeded)."""
-    rng = np.random.default_rng([seed, 7])
-    out = []
-    for i in range(n):
-        x0 = float(rng.uniform(30.0, 70.0))
-        out.append({"mu_low": float(rng.uniform(0.1, 0.5)), "patch_x0_m": x0,
-                    "patch_x1_m": x0 + float(rng.uniform(20.0, 60.0)),
-                    "speed_kmh": float(rng.uniform(60.0, 100.0)),
-                    "obstacle_x_m": float(rng.uniform(50.0, 80.0)),
-                    "noise_seed": int(rng.integers(0, 2**31 - 1))})
-    return out
+    return closed_loop.random_specs(n, seed, 7, mu_low=(0.1, 0.5), patch_start=(30.0, 70.0),
+                                    patch_length=(20.0, 60.0), speed_kmh=(60.0, 100.0),
+                                    obstacle_x=(50.0, 80.0))
 
 
 def _scenario(sp, noise_gain=0.0):
-    return closed_loop.Scenario(
-        road=RoadParams.patch(0.85, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
-        scene=apf.Scene(obstacle_x=_f(sp["obstacle_x_m"])),
-        speed=_f(units.kmh(sp["speed_kmh"])),
-        noise_seed=jnp.asarray(sp["noise_seed"], jnp.int32), noise_gain=_f(noise_gain))
+    return closed_loop.scenario_from_spec(sp, noise_gain, jnp.float32)
 
 
 def stack(scens):

@@ -31,7 +31,6 @@ import warnings
 from typing import Callable, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jax4wis.bayesopt import gp, qmc

@@ -230,7 +230,7 @@ def _build_parser():
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     tc = sub.add_parser(
         "tune-controller", help="tune MPC weights and DYC gains: gradient vs Bayesian",
-        description="Tune the controller's eight numbers (MPC Q = q_phi, q_y and R = r; DYC "
+        description="Tune 4wisd-dyc's eight numbers (MPC Q = q_phi, q_y and R = r; DYC "
         "eta, k1, k2, boundary layer phi, yaw-rate lag tau_r) over a batch of random "
         "friction scenarios, by gradient descent (Adam, optax) through the differentiable "
         "closed loop (plant, estimator, APF, MPC with its QP differentiated implicitly, DYC), "

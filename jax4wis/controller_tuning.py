@@ -71,13 +71,6 @@ class ControllerParams:
         return cls(mpc.MPCWeights(q_phi=v[0], q_y=v[1], r=v[2]),
                    dyc.DYCGains(eta=v[3], k1=v[4], k2=v[5], phi=v[6], tau_r=v[7]))
 
-    def to_dict(self) -> dict:
-        return {k: float(x) for k, x in zip(PARAM_NAMES, np.asarray(self.vector()))}
-
-    @classmethod
-    def from_dict(cls, d) -> "ControllerParams":
-        return cls.from_vector(jnp.asarray([float(d[k]) for k in PARAM_NAMES]))
-
 
 @dataclasses.dataclass(frozen=True)
 class SurrogateConfig:
@@ -178,7 +171,8 @@ def loop_config(setup: Setup) -> closed_loop.LoopConfig:
 
 
 def terms(log, scene: apf.Scene, speed, seconds, dt, sc: SurrogateConfig) -> dict:
-    """The surrogate's four terms of one run (module docstring), in their units."""
+    """The surrogate's four terms of one run (module docstring), in their units, and
+    the largest departure (reported, not optimised)."""
     n_ref = int(round(seconds * 1.2 / dt))
     _, y_ref, x_ref = apf.local_path(scene, 0.0, 0.0, speed, n_ref, dt)
     dev = log.y - jnp.interp(log.x, x_ref, y_ref)
@@ -200,14 +194,14 @@ def combine(t: dict, sc: SurrogateConfig):
 
 
 def make_objective(setup: Setup, params: VehicleParams | None = None, lstm_est=None,
-                   checkpoint: bool = True, cfg: closed_loop.LoopConfig | None = None):
+                   checkpoint: bool = True):
     """``objective(log_theta (8,), scenario batch) -> (J, aux)``, pure and differentiable.
 
-    aux: per-scenario terms and J, and the Logs' finiteness. ``log_theta`` is the
-    natural log of the eight numbers in ``PARAM_NAMES`` order.
+    aux, per scenario: J, the terms of ``terms``, ``left_road`` and ``qp_failures``.
+    ``log_theta`` is the natural log of the eight numbers in ``PARAM_NAMES`` order.
     """
     params = VehicleParams() if params is None else params
-    cfg = loop_config(setup) if cfg is None else cfg
+    cfg = loop_config(setup)
     dt = cfg.plant.control_dt
     n_steps = int(round(setup.seconds / dt))
     sc = setup.surrogate
@@ -615,10 +609,9 @@ def _machine() -> dict:
 def plot(summary: dict, path):
     """Training surrogate against wall time (best so far; dots: every evaluation) for
     each method, and the held-out surrogate before and after."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from jax4wis import plots
 
+    plt = plots._plt()
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [2, 1]})
     j0 = summary["start"]["train"]["J"]
     colours = {"gradient": "C0", "bayes": "C1"}
@@ -640,9 +633,7 @@ def plot(summary: dict, path):
     ax[0].legend(fontsize=8)
     ax[1].bar(names, held, color=["grey"] + [colours[n] for n in names[1:]])
     ax[1].set(ylabel="held-out surrogate J", title="held-out scenarios")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    plots._save(plt, fig, os.path.dirname(os.path.abspath(path)), os.path.basename(path))
 
 
 def report(summary: dict) -> str:

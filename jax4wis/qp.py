@@ -98,12 +98,17 @@ def _unit_rows(A, d):
     return Aw / rn[:, None], rn
 
 
-def _equilibrate(P, q, A, l, u, x_scale, soft):
+def _cost_scale(P, q, x_scale):
+    """(d, Pw, qw, c): variable scales, the scaled cost and its scale c."""
     n = q.shape[-1]
     d = jnp.ones(n, q.dtype) if x_scale is None else x_scale
     Pw = P * d[:, None] * d[None, :]
     qw = q * d
-    c = jnp.maximum(jnp.mean(jnp.diag(Pw)), jnp.max(jnp.abs(qw)))
+    return d, Pw, qw, jnp.maximum(jnp.mean(jnp.diag(Pw)), jnp.max(jnp.abs(qw)))
+
+
+def _equilibrate(P, q, A, l, u, x_scale, soft):
+    d, Pw, qw, c = _cost_scale(P, q, x_scale)
     Aw, rn = _unit_rows(A, d)
     eq = (Pw / c, qw / c, Aw, l / rn, u / rn)
     if soft is None:
@@ -427,13 +432,11 @@ def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=10
     """
     from jaxopt.implicit_diff import custom_root
 
-    xs = jnp.ones_like(q) if x_scale is None else x_scale
     # the equilibration's cost and row scales, without gradient: they only set the units
     # of the dual and of kappa
     sg = jax.lax.stop_gradient
-    Pw, qw = sg(P) * xs[:, None] * xs[None, :], sg(q) * xs
-    c = jnp.maximum(jnp.mean(jnp.diag(Pw)), jnp.max(jnp.abs(qw)))
-    rn = jnp.maximum(jnp.linalg.norm(sg(A) * xs[None, :], axis=1), 1e-12)
+    xs, _, _, c = _cost_scale(sg(P), sg(q), x_scale)
+    _, rn = _unit_rows(sg(A), xs)
     kappa = rn * rn / c   # A z + kappa lam = rn (A_w w + y_w): the solver's own criterion
     lam_scale = c / rn    # equilibrated dual -> original units
 

@@ -70,15 +70,21 @@ def _patch(s):
     return mu, x0, x1
 
 
-@contextlib.contextmanager
-def _atomic_dir(out, overwrite):
-    """Yield a temporary folder that becomes ``out`` only if the body succeeds."""
+def _check_out(out, overwrite):
+    """``out`` as an absolute path, if it may be written (absent, empty or --overwrite)."""
     out = os.path.abspath(out)
     if os.path.exists(out):
         if not os.path.isdir(out):
             raise UsageError(f"--out {out} exists and is not a folder")
         if os.listdir(out) and not overwrite:
             raise UsageError(f"--out {out} already holds data; pass --overwrite to replace it")
+    return out
+
+
+@contextlib.contextmanager
+def _atomic_dir(out, overwrite):
+    """Yield a temporary folder that becomes ``out`` only if the body succeeds."""
+    out = _check_out(out, overwrite)
     tmp = fsutil.temp_sibling(out)
     try:
         yield tmp
@@ -213,6 +219,17 @@ def _build_parser():
     r.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     _output_args(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    g = r.add_argument_group(
+        "several hosts", "run the same command on every host with the same options and "
+        "its own --process-id; the batches are sharded over all hosts' devices and "
+        "process 0 writes --out (the others write nothing)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                   help="address of process 0, which every process can reach "
+                   "(jax.distributed.initialize)")
+    g.add_argument("--num-processes", metavar="N", type=int, default=None,
+                   help="how many processes")
+    g.add_argument("--process-id", metavar="K", type=int, default=None,
+                   help="this one's, 0 to N-1")
     t = sub.add_parser("tune", help="GP-EI Bayesian optimisation of the LSTM's hyperparameters",
                        description="Tune the LSTM's eight training hyperparameters (Table II) "
                        "by GP-EI Bayesian optimisation; each trial trains on --data and scores "
@@ -369,6 +386,21 @@ def _cmd_reproduce(a):
                else reproduce.ReproduceConfig(**kw))
     except ValueError as err:
         raise UsageError(str(err)) from None
+    dist = (a.coordinator, a.num_processes, a.process_id)
+    if any(v is not None for v in dist):
+        if any(v is None for v in dist):
+            raise UsageError("--coordinator, --num-processes and --process-id go together")
+        if a.num_processes < 1 or not 0 <= a.process_id < a.num_processes:
+            raise UsageError(f"--process-id must be in 0..{a.num_processes - 1} and "
+                             f"--num-processes >= 1, got {a.process_id} of {a.num_processes}")
+        if a.process_id == 0:
+            _check_out(a.out, a.overwrite)  # before the others wait on this one
+        import jax
+        jax.distributed.initialize(a.coordinator, num_processes=a.num_processes,
+                                   process_id=a.process_id)
+        if a.process_id != 0:
+            reproduce.run(None, cfg, progress=False, log=lambda m: None)
+            return 0
     t0 = time.perf_counter()
     with _atomic_dir(a.out, a.overwrite) as tmp:
         res = reproduce.run(tmp, cfg, progress=not a.no_progress,

@@ -47,6 +47,8 @@ def _concrete(x):
     """The value of ``x`` as a NumPy array, or None if it is not a concrete number."""
     if isinstance(x, jax.core.Tracer) or x is None:
         return None
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return None  # sharded over other hosts (jax.distributed): checked where made
     if isinstance(x, (bool, int, float, np.ndarray, np.generic, jax.Array)):
         try:
             return np.asarray(x, dtype=np.float64)

@@ -12,7 +12,8 @@ Steps (each a batched, compiled run):
 
 For each estimator, steps 2 (4wisd-dyc), 3 and 4 are one batch of one compiled program
 (noise enters through ``Scenario.noise_gain``); the batch is sharded across all JAX
-devices (``jax.sharding``), so the same command uses every GPU of a machine.
+devices (``jax.sharding``), so the same command uses every GPU of a machine, and under
+``jax.distributed`` (``jax4wis reproduce --coordinator``) those of several hosts.
 
 Settings every run shares, and why: a run stops (its state frozen) once the car is
 beyond a road edge (``LoopConfig.stop_off_road``): its outcome is decided, and a lost car
@@ -28,7 +29,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import tempfile
 import time
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -121,18 +124,76 @@ def stack(scens):
     return jax.tree.map(lambda *v: jnp.stack(v), *scens)
 
 
+def _mesh():
+    return jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
+
+
 def shard_batch(tree, n):
     """Pad the leading axis of every leaf to a multiple of the device count and place it
-    sharded across all devices (a 1-D mesh). Returns (tree, padded size)."""
+    sharded across all devices (a 1-D mesh over ``jax.devices()``, every host's under
+    ``jax.distributed``). Returns (tree, padded size).
+
+    Every process must pass the same host values (the scenario batch is drawn from the
+    seed, so it is): each one places only the shards of its own devices
+    (``jax.make_array_from_callback``), so no process holds device memory for another's.
+    """
     devs = jax.devices()
     m = -(-n // len(devs)) * len(devs)
     if m != n:
         tree = jax.tree.map(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], m - n, 0)]), tree)
     if len(devs) > 1:
-        mesh = jax.sharding.Mesh(np.array(devs), ("batch",))
-        tree = jax.device_put(tree, jax.sharding.NamedSharding(
-            mesh, jax.sharding.PartitionSpec("batch")))
+        sharding = jax.sharding.NamedSharding(_mesh(), jax.sharding.PartitionSpec("batch"))
+
+        def place(v):
+            v = np.asarray(v)
+            return jax.make_array_from_callback(v.shape, sharding, lambda idx: v[idx])
+
+        tree = jax.tree.map(place, tree)
     return tree, m
+
+
+def replicate(tree):
+    """Every leaf as a global array replicated on all devices (the arguments shared by a
+    sharded batch, e.g. LSTM weights). Under ``jax.distributed`` the processes must hold
+    equal values: ``sync_from_first_process`` makes them so."""
+    if len(jax.devices()) == 1:
+        return tree
+    sharding = jax.sharding.NamedSharding(_mesh(), jax.sharding.PartitionSpec())
+
+    def place(v):
+        v = np.asarray(v)
+        return jax.make_array_from_callback(v.shape, sharding, lambda idx: v[idx])
+
+    return jax.tree.map(place, tree)
+
+
+def sync_from_first_process(tree, what="LSTM"):
+    """Under ``jax.distributed``, process 0's values of ``tree`` on every process (one
+    process's floating-point results may differ from another's on other hardware, and a
+    sharded batch needs one set of weights). The structure (leaf shapes) must agree: it
+    is checked, and a mismatch names the fix."""
+    if jax.process_count() == 1 or tree is None:
+        return tree
+    from jax.experimental import multihost_utils
+
+    leaves, treedef = jax.tree.flatten(tree)
+    desc = repr((str(treedef), [(l.shape, str(l.dtype)) for l in leaves]))
+    sig = np.array([zlib.crc32(desc.encode())], np.int64)
+    sigs = np.asarray(multihost_utils.process_allgather(sig))
+    if not np.all(sigs == sigs.flat[0]):
+        raise RuntimeError(f"the processes built {what}s of different shapes; run with "
+                           "--pretrained (or one shared --lstm) under jax.distributed")
+    leaves = multihost_utils.broadcast_one_to_all([np.asarray(l) for l in leaves])
+    return jax.tree.unflatten(treedef, [np.asarray(l) for l in leaves])
+
+
+def to_host(tree):
+    """A (possibly sharded, possibly multi-host) result as NumPy arrays, whole on every
+    process (``process_allgather`` when other hosts hold shards)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+    return jax.tree.map(np.asarray, tree)
 
 
 _RUNNERS = {}
@@ -155,9 +216,9 @@ def runner(controller, estimator, n_steps, noisy):
 def run_batch(controller, estimator, scens, n_steps, noisy=False, lstm_est=None):
     """Run a list of Scenarios as one sharded batch; returns the Log as NumPy, (B, T, ...)."""
     batch, _ = shard_batch(stack(scens), len(scens))
-    logs = runner(controller, estimator, n_steps, noisy)(
-        batch, lstm_est if estimator == "lstm" else None)
-    return jax.tree.map(lambda v: np.asarray(v)[:len(scens)], logs)
+    est = replicate(lstm_est) if estimator == "lstm" else None
+    logs = runner(controller, estimator, n_steps, noisy)(batch, est)
+    return jax.tree.map(lambda v: v[:len(scens)], to_host(logs))
 
 
 def _take(log, i):
@@ -216,7 +277,19 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
 
 
 def run(out_dir, cfg: ReproduceConfig = ReproduceConfig(), progress=True, log=print):
-    """The whole study into ``out_dir`` (created). Returns the results dict."""
+    """The whole study into ``out_dir`` (created). Returns the results dict.
+
+    Under ``jax.distributed`` every process calls it with the same ``cfg``: the batches
+    are sharded over every host's devices and the results gathered on all of them; only
+    process 0 writes ``out_dir`` (and logs); the others make their LSTM stage in a
+    temporary folder, deleted after, and use process 0's weights."""
+    if jax.process_index() != 0:
+        with tempfile.TemporaryDirectory(prefix="jax4wis-reproduce-") as scratch:
+            return _run(scratch, cfg, False, lambda m: None, write=False)
+    return _run(out_dir, cfg, progress, log, write=True)
+
+
+def _run(out_dir, cfg, progress, log, write):
     from jax4wis import plots
 
     os.makedirs(out_dir, exist_ok=True)
@@ -227,6 +300,7 @@ def run(out_dir, cfg: ReproduceConfig = ReproduceConfig(), progress=True, log=pr
     if "lstm" in cfg.estimators:
         t0 = time.perf_counter()
         lstm_est, lstm_info = _lstm(cfg, out_dir, progress, log)
+        lstm_est = sync_from_first_process(lstm_est)
         timings["lstm_s"] = time.perf_counter() - t0
     specs = sweep_specs(cfg.sweep, cfg.seed)
     paper = {}        # (controller, estimator) -> metrics
@@ -263,6 +337,8 @@ def run(out_dir, cfg: ReproduceConfig = ReproduceConfig(), progress=True, log=pr
             timings[f"{ctrl}/{est}_s"] = time.perf_counter() - t0
             log(f"  {ctrl:9s} {est:6s} {timings[f'{ctrl}/{est}_s']:6.1f} s")
     results = _results(cfg, paper, noise, sweep, specs, lstm_info)
+    if not write:
+        return results
     # files: results.json (deterministic), timings.json, trajectories.npz, figures, report.md
     with open(os.path.join(out_dir, "results.json"), "w") as f:
         json.dump(results, f, indent=1, sort_keys=True)
@@ -275,7 +351,8 @@ def run(out_dir, cfg: ReproduceConfig = ReproduceConfig(), progress=True, log=pr
     timings["total_s"] = time.perf_counter() - t_start
     with open(os.path.join(out_dir, "timings.json"), "w") as f:
         json.dump({**{k: round(v, 2) for k, v in timings.items()},
-                   "devices": [str(d) for d in jax.devices()]}, f, indent=1)
+                   "devices": [str(d) for d in jax.devices()],
+                   "processes": jax.process_count()}, f, indent=1)
     return results
 
 

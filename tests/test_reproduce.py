@@ -1,5 +1,6 @@
 """``jax4wis reproduce`` end to end (tiny), determinism, metrics re-derived from the saved
-trajectories, and the sharded sweep on four host devices equal to one device."""
+trajectories, and the sweep sharded over two processes of four host devices equal to one
+device."""
 
 import json
 import os
@@ -37,6 +38,12 @@ def test_tiny_reproduce_writes_everything(tiny):
 def test_cli_refuses_bad_input(capsys, tmp_path):
     assert cli.main(["reproduce", "--sweep", "-1", "--out", str(tmp_path / "o")]) == 2
     assert "--sweep" in capsys.readouterr().err and not (tmp_path / "o").exists()
+    o = str(tmp_path / "o")
+    assert cli.main(["reproduce", "--coordinator", "localhost:1", "--out", o]) == 2
+    assert "go together" in capsys.readouterr().err
+    assert cli.main(["reproduce", "--coordinator", "localhost:1", "--num-processes", "2",
+                     "--process-id", "2", "--out", o]) == 2
+    assert "--process-id" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
 def test_same_seed_same_results(tiny, tmp_path):
@@ -59,22 +66,55 @@ def test_two_metrics_rederived_from_saved_trajectories(tiny):
                                rtol=1e-6)
 
 
-_SHARDED = """
+_MULTIHOST = """
+import sys
 import numpy as np, jax
-from jax4wis import reproduce
-assert len(jax.devices()) == 4, jax.devices()
-specs = reproduce.sweep_specs(4, 0)
-lg = reproduce.run_batch("4wisd-dyc", "oracle", [reproduce._scenario(s) for s in specs], 10)
-np.save({out!r}, np.stack([lg.y, lg.r], -1))
+pid = int(sys.argv[1])
+jax.distributed.initialize({addr!r}, num_processes=2, process_id=pid)
+assert len(jax.devices()) == 8 and len(jax.local_devices()) == 4, jax.devices()
+from jax4wis import lstm, reproduce
+est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)
+if pid == 1:  # a process whose own weights differ is overruled by process 0's
+    est = jax.tree.map(lambda v: v + 1.0, est)
+est = reproduce.sync_from_first_process(est)
+lg = reproduce.run_batch("4wisd-dyc", "lstm", {scens}, 30, True, est)
+if pid == 0:
+    np.save({out!r}, np.stack([lg.y, lg.r], -1))
 """
 
 
-def test_sharded_batch_on_four_devices_equals_one_device(tmp_path):
+def _lstm_batch():
+    """The LSTM batch of the tiny study: paper scene at three noise gains, two sweep runs
+    (5 scenarios: padded to 8 over 8 devices)."""
+    return ("[reproduce.paper_scene(0, g) for g in (0.0, 1.0, 2 ** 0.5)] + "
+            "[reproduce._scenario(s, 1.0) for s in reproduce.sweep_specs(2, 0)]")
+
+
+def test_sharded_over_two_processes_of_four_devices_equals_one_device(tmp_path):
+    """Two processes under jax.distributed (gloo on CPU), each with
+    --xla_force_host_platform_device_count=4: the batch is sharded over all 8 devices,
+    the LSTM weights are process 0's on both, and the gathered result equals one device."""
+    import socket
+
+    from jax4wis import lstm
+
+    with socket.socket() as sk:
+        sk.bind(("localhost", 0))
+        port = sk.getsockname()[1]
     out = str(tmp_path / "sharded.npy")
+    script = _MULTIHOST.format(addr=f"localhost:{port}", scens=_lstm_batch(), out=out)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu")
-    subprocess.run([sys.executable, "-c", _SHARDED.format(out=out)], env=env, check=True,
-                   timeout=300)
-    specs = reproduce.sweep_specs(4, 0)
-    lg = reproduce.run_batch("4wisd-dyc", "oracle", [reproduce._scenario(s) for s in specs], 10)
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(k)], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for k in (0, 1)]
+    try:
+        errs = [p.communicate(timeout=300)[1] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    for p, e in zip(procs, errs):
+        assert p.returncode == 0, e[-3000:]
+    est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)
+    lg = reproduce.run_batch("4wisd-dyc", "lstm", eval(_lstm_batch()), 30, True, est)
     np.testing.assert_allclose(np.load(out), np.stack([lg.y, lg.r], -1), rtol=1e-5, atol=1e-6)

@@ -1,10 +1,11 @@
 """MPC QP and closed-loop throughput.
 
 1. The same fixed set of MPC QPs (random states near the paper scenario, paper and
-   tuned weights; u and du bounds as rows) solved batched under ``jit(vmap)`` by
-   ``jax4wis.qp.solve`` (its ADMM default and jaxopt's BoxOSQP) and by OSQP (C) one QP
-   at a time. Accuracy is the first-move error (over the QPs each reports solved)
-   against OSQP run to 1e-10 with polishing.
+   tuned weights; u and du bounds as rows) solved batched by ``jax4wis.qp.solve_batch``
+   (the constrained problems compacted), by ``jit(vmap(jax4wis.qp.solve))`` (its ADMM
+   default and jaxopt's BoxOSQP) and by OSQP (C) one QP at a time. Accuracy is the
+   first-move error (over the QPs each reports solved) against OSQP run to 1e-10 with
+   polishing.
 2. Closed-loop throughput (simulated scenario-seconds per wall-second) of
    ``closed_loop.simulate`` vmapped over scenarios, at several batch sizes.
 
@@ -77,14 +78,17 @@ def bench_qp(n, repeats):
     assert np.all(a == a[:1])
     shared = list(qps[:2]) + [qps[2][0]] + list(qps[3:])
     axes = (0, 0, None, 0, 0, 0)
-    variants = [("ADMM + polish (jax4wis.qp, batched, default)",
-                 dict(method="admm", tol=mcfg.qp_tol, maxiter=mcfg.qp_maxiter)),
+    admm = dict(tol=mcfg.qp_tol, maxiter=mcfg.qp_maxiter)
+    variants = [("ADMM + polish, compacted batch (jax4wis.qp.solve_batch)",
+                 jax.jit(lambda *a: qp.solve_batch(*a[:5], x_scale=a[5], **admm))),
+                ("ADMM + polish, vmap(jax4wis.qp.solve)",
+                 jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5], **admm),
+                                  in_axes=axes))),
                 ("jaxopt BoxOSQP (batched, equilibrated)",
-                 dict(method="boxosqp", tol=1e-5, maxiter=500))]
+                 jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5], method="boxosqp",
+                                                      tol=1e-5, maxiter=500), in_axes=axes)))]
     rows = []
-    for name, kw in variants:
-        solve = jax.jit(jax.vmap(lambda *args, kw=kw: qp.solve(*args[:5], x_scale=args[5], **kw),
-                                 in_axes=axes))
+    for name, solve in variants:
         t0 = time.perf_counter()
         res = jax.block_until_ready(solve(*shared))
         first = time.perf_counter() - t0

@@ -52,7 +52,11 @@ class MPCConfig:
       steer_mask: which wheels the MPC steers (FWS: (1, 1, 0, 0)).
       qp_tol, qp_maxiter, qp_phases: ADMM tolerance, iteration cap and rho-update
         points on the equilibrated QP (``qp.solve``); qp_rho, qp_rho_soft: its initial
-        step size without and with the soft output rows (``solve``).
+        step size without and with the soft output rows (``solve``); qp_compact: under
+        vmap (a batch of scenarios) solve with ``qp.solve_batch``, which works on the
+        constrained problems only, compacted into chunks (``qp.solve_compacting``;
+        4x faster on a batch of QPs, but in the closed loop at batch 1024 no faster
+        than the default ``vmap(qp.solve)``, measured).
     """
 
     dt: float = 0.01
@@ -69,6 +73,7 @@ class MPCConfig:
     qp_phases: tuple = ()
     qp_rho: float = 0.1
     qp_rho_soft: float = 10.0  # stage with soft rows: at 0.1 ADMM stalled there (tests)
+    qp_compact: bool = False   # True: no faster in the loop, measured (bench/README.md)
 
     def __post_init__(self):
         if not 0 < self.n_ctrl <= self.n_pred:
@@ -224,7 +229,7 @@ def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None, maxiter=Non
                    tol=cfg.qp_tol,
                    maxiter=cfg.qp_maxiter if maxiter is None else maxiter,
                    phases=cfg.qp_phases, rho=cfg.qp_rho,
-                   rho_soft=cfg.qp_rho_soft)
+                   rho_soft=cfg.qp_rho_soft, compact=cfg.qp_compact)
     y = soft.S @ res.z
     scale = jnp.maximum(jnp.abs(soft.us - soft.ls), 1.0)
     active = jnp.any((y < soft.ls - 1e-6 * scale) | (y > soft.us + 1e-6 * scale))

@@ -37,7 +37,9 @@ does), every row to unit norm. Both first try the unconstrained minimiser (one s
 inverse): if it satisfies every row, it is the exact solution (about 80 % of MPC QPs) and
 is returned as SOLVED with zero iterations. Under vmap the iterations run until the
 slowest problem of the batch has converged (or ``maxiter``); converged problems are
-frozen. Callers must check ``status``.
+frozen. ``solve_batch`` avoids both costs for a batch: it works only on the constrained
+problems, compacted into chunks, and runs ADMM long only for the few that need it
+(``solve_compacting`` dispatches to it under vmap). Callers must check ``status``.
 """
 
 from __future__ import annotations
@@ -312,8 +314,53 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
         raise ValueError(f"method: one of {METHODS}, got {method!r}")
     if soft is not None and method != "admm":
         raise ValueError("soft rows need method='admm'")
+    pr = _prepare(P, q, A, l, u, x_scale, warm, soft, feas_tol)
+    if method == "admm":
+        def stage(rows, w0, y0, exact, rho_):
+            w, dual, done, iters = _stage(pr.Pw, pr.qw, rows, w0, y0, tol, maxiter,
+                                          check_every, rho_, phases, polish, polish_rounds)
+            return _or_exact(pr, exact, w, dual, done, iters)
+
+        # hard rows first (their matrix may be shared by a batch); then, where there are
+        # soft rows, all rows warm-started from that solution: a problem whose soft rows
+        # hold there starts at its fixed point and does no iterations
+        w, dual, done, iters = stage(pr.rows_h, pr.w0, pr.y0, pr.ok_h, rho)
+        if pr.sw is not None:
+            w, dual, done, it2 = stage(pr.rows, w, _soft_dual(pr, dual), pr.ok,
+                                       rho if rho_soft is None else rho_soft)
+            iters = iters + it2
+        status = jnp.where(done, SOLVED, MAX_ITER)
+    else:
+        Pw, qw, Aw, lw, uw = pr.Pw, pr.qw, pr.rows_h.A, pr.rows_h.l, pr.rows_h.u
+
+        def run(_):
+            return _boxosqp(Pw, qw, Aw, lw, uw, pr.w0, pr.y0, tol, maxiter)
+
+        def exact(_):
+            return pr.w_unc, jnp.zeros_like(lw), jnp.asarray(SOLVED), jnp.asarray(0)
+
+        w, dual, status, iters = jax.lax.cond(pr.ok, exact, run, None)
+    return _result(pr, w, dual, status, iters)
+
+
+class _Prepared(NamedTuple):
+    """One equilibrated problem, its unconstrained minimiser and the ADMM start."""
+
+    d: jax.Array
+    Pw: jax.Array
+    qw: jax.Array
+    rows_h: _Rows      # hard rows
+    rows: _Rows        # hard and soft rows (== rows_h without soft rows)
+    sw: Soft | None
+    w_unc: jax.Array
+    ok_h: jax.Array    # the unconstrained minimiser satisfies the hard rows
+    ok: jax.Array      # ... and the soft rows: it is the solution
+    w0: jax.Array
+    y0: jax.Array
+
+
+def _prepare(P, q, A, l, u, x_scale, warm, soft, feas_tol):
     d, (Pw, qw, Aw, lw, uw), sw = _equilibrate(P, q, A, l, u, x_scale, soft)
-    rows_h = _Rows(Aw, lw, uw, None)
     m_h = lw.shape[0]
     w_unc = spd_inverse(Pw) @ -qw
     aw = Aw @ w_unc
@@ -329,43 +376,180 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
     # an exact unconstrained minimiser starts the iterations at their fixed point
     w0 = jnp.where(ok_h, w_unc, w0)
     y0 = jnp.where(ok_h, 0.0, y0)
+    rows_h = _Rows(Aw, lw, uw, None)
+    rows = rows_h if sw is None else _Rows(Aw, lw, uw, sw)
+    return _Prepared(d, Pw, qw, rows_h, rows, sw, w_unc, ok_h, ok, w0, y0)
 
-    if method == "admm":
-        def stage(rows, w0, y0, exact, rho_):
-            w, z, dual, done, iters = _admm(Pw, qw, rows, w0, y0, tol, maxiter, check_every,
-                                            rho_, phases)
-            if polish:
-                wp, yp, good = _polish(Pw, qw, rows, w, z, dual, _POLISH_TOL,
-                                       rounds=polish_rounds)
-                # a polished point that passes the KKT checks is a solution whether or
-                # not the ADMM residuals reached tol (ADMM then only supplied the
-                # active set)
-                good &= ~exact
-                w, dual = jnp.where(good, wp, w), jnp.where(good, yp, dual)
-                done = done | good
-            w, dual = jnp.where(exact, w_unc, w), jnp.where(exact, 0.0, dual)
-            return w, dual, exact | done, jnp.where(exact, 0, iters)
 
-        # hard rows first (their matrix may be shared by a batch); then, where there are
-        # soft rows, all rows warm-started from that solution: a problem whose soft rows
-        # hold there starts at its fixed point and does no iterations
-        w, dual, done, iters = stage(rows_h, w0, y0, ok_h, rho)
-        if sw is not None:
-            y_s = jnp.concatenate([dual, jnp.zeros_like(sw.ls)])
-            w, dual, done, it2 = stage(_Rows(Aw, lw, uw, sw), w, y_s, ok,
-                                       rho if rho_soft is None else rho_soft)
-            iters = iters + it2
-        status = jnp.where(done, SOLVED, MAX_ITER)
-    else:
-        def run(_):
-            return _boxosqp(Pw, qw, Aw, lw, uw, w0, y0, tol, maxiter)
+def _stage(Pw, qw, rows, w0, y0, tol, maxiter, check_every, rho, phases, polish,
+           polish_rounds):
+    """ADMM from (w0, y0), then polishing: (w, dual, done, iterations)."""
+    w, z, dual, done, iters = _admm(Pw, qw, rows, w0, y0, tol, maxiter, check_every, rho,
+                                    phases)
+    if polish:
+        wp, yp, good = _polish(Pw, qw, rows, w, z, dual, _POLISH_TOL, rounds=polish_rounds)
+        # a polished point that passes the KKT checks is a solution whether or not the
+        # ADMM residuals reached tol (ADMM then only supplied the active set)
+        w, dual = jnp.where(good, wp, w), jnp.where(good, yp, dual)
+        done = done | good
+    return w, dual, done, iters
 
-        def exact(_):
-            return w_unc, jnp.zeros(m_h, q.dtype), jnp.asarray(SOLVED), jnp.asarray(0)
 
-        w, dual, status, iters = jax.lax.cond(ok, exact, run, None)
-    return QPResult(z=w * d, dual=dual, status=jnp.asarray(status).astype(jnp.int32),
-                    iterations=jnp.asarray(iters).astype(jnp.int32), unconstrained=ok)
+def _or_exact(pr, exact, w, dual, done, iters):
+    """A stage's result, or the unconstrained minimiser where that is exact."""
+    return (jnp.where(exact, pr.w_unc, w), jnp.where(exact, 0.0, dual), exact | done,
+            jnp.where(exact, 0, iters))
+
+
+def _soft_dual(pr, dual):
+    return jnp.concatenate([dual, jnp.zeros_like(pr.sw.ls)])
+
+
+def _result(pr, w, dual, status, iters):
+    return QPResult(z=w * pr.d, dual=dual, status=jnp.asarray(status).astype(jnp.int32),
+                    iterations=jnp.asarray(iters).astype(jnp.int32), unconstrained=pr.ok)
+
+
+# --- batched entry point with compaction -------------------------------------------
+#
+# Under vmap a while loop runs every problem until the slowest of the batch is done, and
+# everything is computed for the problems the unconstrained minimiser already solves.
+# ``solve_batch`` instead sorts the problems that still need work to the front and works
+# on them a chunk at a time, in a loop that stops when none is left: first a short ADMM
+# run and polishing for every constrained problem (polishing certifies most of them),
+# then the full ADMM run for the few left, in smaller chunks.
+
+
+def _compacted(fn, need, data, init, chunk):
+    """``init`` with the rows where ``need`` replaced by ``vmap(fn)`` of ``data``'s rows,
+    computed ``chunk`` rows at a time, needing rows first, until none is left. ``data``
+    and ``init`` are pytrees of (B, ...) arrays; fn maps one row of data to one of init."""
+    b = need.shape[0]
+    chunk = max(1, min(chunk, b))
+    n_chunks = -(-b // chunk)
+    order = jnp.argsort(~need, stable=True)
+    # rows that do not need work (and the padding) scatter to index b: dropped
+    idx = jnp.where(need[order], order, b)
+    idx = jnp.concatenate([idx, jnp.full(n_chunks * chunk - b, b, idx.dtype)])
+    count = jnp.sum(need)
+    vfn = jax.vmap(fn)
+
+    def body(c):
+        k, out = c
+        ix = jax.lax.dynamic_slice_in_dim(idx, k * chunk, chunk)
+        rows = jax.tree.map(lambda v: jnp.take(v, ix, axis=0, mode="clip"), data)
+        res = vfn(rows)
+        out = jax.tree.map(lambda o, r: o.at[ix].set(r, mode="drop"), out, res)
+        return k + 1, out
+
+    return jax.lax.while_loop(lambda c: c[0] * chunk < count, body, (0, init))[1]
+
+
+def solve_batch(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1000,
+                feas_tol=1e-6, check_every=10, rho=0.1, phases=(), polish=True,
+                polish_rounds=2, rho_soft=None, first_iters=20, chunk=256, tail_chunk=32):
+    """``solve`` (method "admm") for a batch, with the constrained problems compacted.
+
+    Same problem and result as ``vmap(solve)``, but the batch axis is explicit: every
+    argument has a leading batch axis B except ``A``, which may be (m, n), shared by the
+    batch, or (B, m, n), and ``x_scale``, which may be (n,); ``maxiter`` may be (B,).
+    Each stage (hard rows; then all rows, with soft ones) runs
+
+    1. on the problems whose unconstrained minimiser is not the solution, ``chunk`` at
+       a time: at most ``first_iters`` ADMM iterations and polishing;
+    2. on those still unsolved, ``tail_chunk`` at a time: ADMM up to ``maxiter`` from
+       there, and polishing.
+
+    So the work is that of the constrained problems, and the long ADMM runs are those of
+    the few that need them (a vmapped while loop runs its whole batch until the slowest
+    member has converged). A problem solved by polishing in step 1 is certified by the
+    same KKT checks as in ``solve``; its iterate may differ from ``vmap(solve)``'s within
+    ``tol``. A problem with ``maxiter`` 0 gets no work (SOLVED only where the
+    unconstrained minimiser is exact). Measured on 1024 MPC QPs (bench/mpc.py): about
+    4x faster than ``vmap(solve)`` at the same accuracy. Not differentiable itself:
+    ``solve_implicit(..., compact=True)`` is, and uses it under vmap.
+    """
+    b = q.shape[0]
+    n = q.shape[-1]
+    a_axis = None if A.ndim == 2 else 0
+    xs = None if x_scale is None else jnp.broadcast_to(x_scale, (b, n))
+    maxiter = jnp.broadcast_to(jnp.asarray(maxiter), (b,))
+    pr = jax.vmap(_prepare, in_axes=(0, 0, a_axis, 0, 0, 0, 0, 0, None))(
+        P, q, A, l, u, xs, warm, soft, feas_tol)
+    Ah = pr.rows_h.A if a_axis == 0 else pr.rows_h.A[0]
+    if a_axis is None:  # equilibrated rows of a shared A are equal: keep one copy
+        pr = pr._replace(rows_h=pr.rows_h._replace(A=None),
+                         rows=pr.rows._replace(A=None))
+
+    def rows_of(r, soft_rows):
+        a = Ah if r.rows_h.A is None else r.rows_h.A
+        src = r.rows if soft_rows else r.rows_h
+        return _Rows(a, src.l, src.u, src.soft)
+
+    def run_stage(w0, y0, exact, rho_, soft_rows):
+        def first(r):
+            pr_i, w0_i, y0_i, mi = r
+            return _stage(pr_i.Pw, pr_i.qw, rows_of(pr_i, soft_rows), w0_i, y0_i, tol,
+                          jnp.minimum(mi, first_iters), check_every, rho_, phases, polish,
+                          polish_rounds)
+
+        def rest(r):
+            pr_i, w0_i, y0_i, mi, it0 = r
+            w, dual, done, it = _stage(pr_i.Pw, pr_i.qw, rows_of(pr_i, soft_rows), w0_i, y0_i,
+                                       tol, mi - it0, check_every, rho_, (), polish,
+                                       polish_rounds)
+            return w, dual, done, it + it0
+
+        need = ~exact & (maxiter > 0)  # a problem allowed no iterations gets no work
+        init = (w0, y0, exact, jnp.zeros(b, jnp.int32))
+        out = _compacted(first, need, (pr, w0, y0, maxiter), init, chunk)
+        need = need & ~out[2] & (out[3] < maxiter)
+        out = _compacted(rest, need, (pr, out[0], out[1], maxiter, out[3]), out, tail_chunk)
+        return jax.vmap(_or_exact)(pr._replace(rows_h=None, rows=None), exact, *out)
+
+    w, dual, done, iters = run_stage(pr.w0, pr.y0, pr.ok_h, rho, False)
+    if pr.sw is not None:
+        y_s = jnp.concatenate([dual, jnp.zeros_like(pr.sw.ls)], axis=1)
+        w, dual, done, it2 = run_stage(w, y_s, pr.ok, rho if rho_soft is None else rho_soft,
+                                       True)
+        iters = iters + it2
+    return jax.vmap(_result)(pr._replace(rows_h=None, rows=None), w, dual,
+                             jnp.where(done, SOLVED, MAX_ITER), iters)
+
+
+_BATCH_ONLY = ("first_iters", "chunk", "tail_chunk")
+
+
+def solve_compacting(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=1000,
+                     **kwargs):
+    """``solve`` (method "admm") for one problem; under ``jax.vmap``, ``solve_batch``
+    (``jax.custom_batching.custom_vmap``), so code written for one problem (the MPC
+    step) and vmapped over scenarios gets the compacted batch. ``kwargs``: those of
+    ``solve`` and of ``solve_batch`` (``first_iters``, ``chunk``, ``tail_chunk``)."""
+    one_kw = {k: v for k, v in kwargs.items() if k not in _BATCH_ONLY}
+    if one_kw.get("method", "admm") != "admm":
+        raise ValueError("solve_compacting: method 'admm' only")
+    one_kw.pop("method", None)
+    batch_kw = {k: v for k, v in kwargs.items() if k != "method"}
+
+    @jax.custom_batching.custom_vmap
+    def f(P, q, A, l, u, x_scale, warm, soft, maxiter):
+        return solve(P, q, A, l, u, x_scale=x_scale, warm=warm, soft=soft, maxiter=maxiter,
+                     **one_kw)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, P, q, A, l, u, x_scale, warm, soft, maxiter):
+        def full(v, batched):
+            return v if batched else jnp.broadcast_to(v, (axis_size,) + v.shape)
+
+        args = (P, q, l, u, x_scale, warm, soft, maxiter)
+        flags = tuple(in_batched[i] for i in (0, 1, 3, 4, 5, 6, 7, 8))
+        P, q, l, u, x_scale, warm, soft, maxiter = jax.tree.map(full, args, flags)
+        res = solve_batch(P, q, A, l, u, x_scale=x_scale, warm=warm, soft=soft,
+                          maxiter=maxiter, **batch_kw)
+        return res, jax.tree.map(lambda _: True, res)
+
+    return f(P, q, A, l, u, x_scale, warm, soft, jnp.asarray(maxiter))
 
 
 # --- implicit differentiation -------------------------------------------------------
@@ -420,7 +604,7 @@ def _ridge_lu(matvec, b):
 
 
 def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=1000,
-                   **kwargs):
+                   compact=False, **kwargs):
     """``solve``, differentiable: the returned ``z`` has gradients with respect to P, q,
     A, l, u and the soft rows' data by implicit differentiation of the KKT conditions
     (the block comment above); ``dual`` and the rest carry none. Same arguments and
@@ -429,6 +613,8 @@ def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=10
     on ``status != SOLVED`` (``mpc.step``) take no gradient from it. A soft row with a
     linear penalty (w1 > 0) held exactly at its bound is differentiated as if free
     (its subgradient is not part of the conditions): the MPC's soft rows have w1 = 0.
+    ``compact``: solve with ``solve_compacting`` (under vmap, ``solve_batch``); the
+    gradient is the same implicit one.
     """
     from jaxopt.implicit_diff import custom_root
 
@@ -441,8 +627,8 @@ def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=10
     lam_scale = c / rn    # equilibrated dual -> original units
 
     def forward(init, P, q, A, l, u, kappa, soft, x_scale, lam_scale, maxiter):
-        res = solve(P, q, A, l, u, x_scale=x_scale, warm=init, soft=soft, maxiter=maxiter,
-                    **kwargs)
+        res = (solve_compacting if compact else solve)(
+            P, q, A, l, u, x_scale=x_scale, warm=init, soft=soft, maxiter=maxiter, **kwargs)
         lam = lam_scale * res.dual[:l.shape[0]]
         return (res.z, lam), res
 

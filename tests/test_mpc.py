@@ -90,6 +90,7 @@ def test_paper_weight_qp_matches_osqp(seed):
     assert np.all(az >= np.asarray(lo) - 1e-6) and np.all(az <= np.asarray(hi) + 1e-6)
 
 
+@functools.lru_cache(maxsize=None)  # several tests use the same QPs
 def _mpc_qp(seed, weights):
     x0, u0, fx = _point(seed)
     u0 = jnp.clip(u0 * 6.0, -0.36, 0.36)  # near the 21 deg limit: magnitude and rate bounds bind
@@ -130,6 +131,22 @@ def test_constrained_mpc_qps_match_osqp(method):
         assert np.all(az >= np.asarray(lo) - tol) and np.all(az <= np.asarray(hi) + tol)
 
 
+def _osqp_slacks(pm, q, am, lo, hi, sm, ls, us, w1, w2):
+    """OSQP on the soft-row problem written with explicit slacks: x = [z, s_l, s_u]."""
+    n, m, k = q.shape[0], lo.shape[0], ls.shape[0]
+    big_p = np.zeros((n + 2 * k,) * 2)
+    big_p[:n, :n] = pm
+    big_p[n:, n:] = np.diag(np.concatenate([w2, w2]))
+    big_q = np.concatenate([q, w1, w1])
+    rows = [np.hstack([am, np.zeros((m, 2 * k))]),
+            np.hstack([sm, np.eye(k), np.zeros((k, k))]),     # S z + s_l >= ls
+            np.hstack([sm, np.zeros((k, k)), -np.eye(k)]),    # S z - s_u <= us
+            np.hstack([np.zeros((2 * k, n)), np.eye(2 * k)])]  # s >= 0
+    big_l = np.concatenate([lo, ls, -np.inf * np.ones(k), np.zeros(2 * k)])
+    big_u = np.concatenate([hi, np.inf * np.ones(k), us, np.inf * np.ones(2 * k)])
+    return _osqp(big_p, big_q, np.vstack(rows), big_l, big_u)[:n]
+
+
 def test_soft_rows_match_osqp_with_explicit_slacks():
     """Soft rows (penalty eliminated in the ADMM prox) against OSQP solving the same
     problem with explicit slack variables s_l, s_u >= 0:
@@ -154,19 +171,7 @@ def test_soft_rows_match_osqp_with_explicit_slacks():
         res = jax.jit(functools.partial(qp.solve, tol=tol))(
             *[jnp.asarray(v, jnp.float32) for v in (pm, q, am, lo, hi)], soft=soft)
         assert int(res.status) == qp.SOLVED
-        # explicit form: x = [z, s_l, s_u]
-        big_p = np.zeros((n + 2 * k,) * 2)
-        big_p[:n, :n] = pm
-        big_p[n:, n:] = np.diag(np.concatenate([w2, w2]))
-        big_q = np.concatenate([q, w1, w1])
-        rows = [np.hstack([am, np.zeros((m, 2 * k))]),
-                np.hstack([sm, np.eye(k), np.zeros((k, k))]),     # S z + s_l >= ls
-                np.hstack([sm, np.zeros((k, k)), -np.eye(k)]),    # S z - s_u <= us
-                np.hstack([np.zeros((2 * k, n)), np.eye(2 * k)])]  # s >= 0
-        big_a = np.vstack(rows)
-        big_l = np.concatenate([lo, ls, -np.inf * np.ones(k), np.zeros(2 * k)])
-        big_u = np.concatenate([hi, np.inf * np.ones(k), us, np.inf * np.ones(2 * k)])
-        ref_z = _osqp(big_p, big_q, big_a, big_l, big_u)[:n]
+        ref_z = _osqp_slacks(pm, q, am, lo, hi, sm, ls, us, w1, w2)
         viol = np.maximum(sm @ ref_z - us, ls - sm @ ref_z)
         if trial == 0:
             assert viol.max() > 0.05  # the penalties are in play, not just the hard rows
@@ -204,3 +209,60 @@ def test_random_box_qps_match_osqp():
         ref_z = _osqp(pm, q, am, lo, hi)
         assert int(res.status) == qp.SOLVED
         np.testing.assert_allclose(np.asarray(res.z, np.float64), ref_z, atol=2e-3)
+
+
+def _mpc_qp_soft(seed, cfg):
+    """A real MPC QP with its soft output rows (tight |Y| bound: the rows bind)."""
+    x0, u0, fx = _point(seed)
+    u0 = jnp.clip(u0 * 6.0, -0.36, 0.36)
+    phi, y, _ = apf.local_path(apf.Scene(), 30.0 + 4.0 * seed, float(x0[4]) + 1.0, x0[0], 16,
+                               0.01)
+    ref = jnp.stack([phi, y], 1).reshape(-1)
+    a, b, f0 = mpc.linearize(P, x0, u0, fx)
+    f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(a, b, f0, x0, u0, cfg.dt)),
+                                       cfg.n_pred, cfg.n_ctrl)
+    return mpc.build_qp(cfg, mpc.TUNED, f_mat, h_mat, e_vec, jnp.concatenate([x0, u0]), ref,
+                        u0)
+
+
+def test_solve_batch_compacted_matches_osqp():
+    """``qp.solve_batch`` (constrained problems compacted into chunks, a short ADMM run
+    and polishing, then the rest) on real MPC QPs: hard rows against OSQP (C) to 1e-3 deg
+    with a shared row matrix and chunks that do not divide the batch; with soft output
+    rows, a row matrix per problem and a per-problem iteration cap against OSQP on the
+    explicit-slack form."""
+    qps = [_mpc_qp(s, mpc.TUNED) for s in range(12)]
+    pm, q, am, lo, hi, xs = [jnp.stack(v) for v in zip(*qps)]
+    kw = dict(chunk=5, tail_chunk=2, first_iters=10)
+    res = jax.jit(functools.partial(qp.solve_batch, **kw))(pm, q, am[0], lo, hi, x_scale=xs[0])
+    # code written for one problem reaches it through vmap (custom_vmap)
+    via_vmap = jax.jit(jax.vmap(lambda *a: qp.solve_compacting(*a[:5], x_scale=a[5], **kw),
+                                in_axes=(0, 0, None, 0, 0, None)))(pm, q, am[0], lo, hi, xs[0])
+    np.testing.assert_allclose(np.asarray(via_vmap.z), np.asarray(res.z), atol=1e-7)
+    assert np.sum(~np.asarray(res.unconstrained)) >= 6
+    assert np.all(np.asarray(res.status) == qp.SOLVED)
+    assert np.max(np.asarray(res.iterations)) > 10  # some went on to the second phase
+    for i, (p_i, q_i, a_i, lo_i, hi_i, _) in enumerate(qps):
+        ref_z = _osqp(*[np.asarray(v, np.float64) for v in (p_i, q_i, a_i, lo_i, hi_i)])
+        err = np.rad2deg(np.max(np.abs(np.asarray(res.z[i, :4], np.float64) - ref_z[:4])))
+        assert err < FIRST_MOVE_TOL_DEG, (i, err)
+        az = np.asarray(a_i, np.float64) @ np.asarray(res.z[i], np.float64)
+        tol = 1e-3 * units.deg(1.0)
+        assert np.all(az >= np.asarray(lo_i) - tol) and np.all(az <= np.asarray(hi_i) + tol)
+
+    cfg = mpc.MPCConfig(y_max=0.5)
+    sq = [_mpc_qp_soft(s, cfg) for s in range(12)]
+    pm, q, am, lo, hi, xs = [jnp.stack([v[k] for v in sq]) for k in range(6)]
+    soft = jax.tree.map(lambda *v: jnp.stack(v), *[v[6] for v in sq])
+    kw = dict(rho=cfg.qp_rho, rho_soft=cfg.qp_rho_soft, tol=cfg.qp_tol)
+    maxiter = jnp.full(12, 300).at[3].set(0)
+    got = jax.jit(functools.partial(qp.solve_batch, chunk=4, tail_chunk=3, **kw))(
+        pm, q, am, lo, hi, x_scale=xs, soft=soft, maxiter=maxiter)
+    solved = np.asarray(got.status) == qp.SOLVED
+    assert np.sum(~np.asarray(got.unconstrained)) >= 6 and solved.sum() >= 10
+    assert not solved[3] or bool(got.unconstrained[3])  # no iterations allowed: no work
+    for i in np.flatnonzero(solved):
+        ref_z = _osqp_slacks(*[np.asarray(v[i], np.float64) for v in (pm, q, am, lo, hi)],
+                             *[np.asarray(v[i], np.float64) for v in soft])
+        err = np.rad2deg(np.max(np.abs(np.asarray(got.z[i, :4], np.float64) - ref_z[:4])))
+        assert err < FIRST_MOVE_TOL_DEG, (i, err)

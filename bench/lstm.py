@@ -2,7 +2,9 @@
 
 1. Training: sequences per second of one full training iteration (forward, MSE, backward,
    global-norm clip, Adam update) at the same network size, sequence length and batch:
-   - ours: ``jax4wis.training``'s compiled step (custom-VJP layer scan),
+   - ours: ``jax4wis.training``'s compiled step (custom-VJP layer scan); also with the
+     CPU split into one XLA device per core and the batch sharded over them
+     (``training.batch_placement``, as ``jax4wis train`` runs),
    - ours with the plain scan differentiated by JAX (``custom_vjp=False``),
    - Flax ``nn.RNN(nn.OptimizedLSTMCell)`` layers + ``nn.Dense``, differentiated by JAX,
    each with XLA's default threading and with XLA on one thread;
@@ -80,16 +82,23 @@ def _jax_train_rows(a):
     rows = []
 
     est = lstm.init(jax.random.key(0), cfg)
+    # a worker whose CPU is split into several XLA devices: the mini-batch sharded over
+    # them (what ``jax4wis train`` does), and only our training step
+    place, replicate, n_dev = training.batch_placement(a.batch)
 
     def run_ours():
-        state = {"p": est.params, "o": training._tx(1.0).init(est.params)}
+        p0, o0, norm = replicate((est.params, training._tx(1.0).init(est.params), est.norm))
+        xs, ys = place(x), place(y)
+        state = {"p": p0, "o": o0}
 
         def step():
-            p, o, loss = training._train_step(state["p"], state["o"], est.norm, x, y, lr, thr, cfg)
+            p, o, loss = training._train_step(state["p"], state["o"], norm, xs, ys, lr, thr, cfg)
             jax.block_until_ready(loss)
             state.update(p=p, o=o)
         return step
     rows.append((OURS, run_ours()))
+    if n_dev > 1:
+        return _compiled(rows)
 
     def make_autodiff(apply, params):
         @jax.jit
@@ -120,6 +129,10 @@ def _jax_train_rows(a):
     rows.append(("Flax nn.RNN(OptimizedLSTMCell), JAX autodiff",
                  make_autodiff(lambda p: fnet.apply(p, x), fparams)))
 
+    return _compiled(rows)
+
+
+def _compiled(rows):
     out = []
     for name, step in rows:
         t0 = time.perf_counter()
@@ -325,8 +338,13 @@ def main(argv=None):
 
     # training: persistent workers, alternated round by round under the same machine load
     one = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + XLA_ONE_THREAD))
+    n_cpu = os.cpu_count() or 1
+    split = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
+                                        f" --xla_force_host_platform_device_count={n_cpu}"))
     workers = {"XLA default": _Worker(sys.executable, "jax-train", a),
                "XLA 1 thread": _Worker(sys.executable, "jax-train", a, env=one)}
+    if n_cpu > 1:
+        workers[f"XLA {n_cpu} devices"] = _Worker(sys.executable, "jax-train", a, env=split)
     why, torch_info = None, None
     tp = _torch_python(a)
     if tp is None:

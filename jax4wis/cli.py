@@ -219,6 +219,9 @@ def _build_parser():
     r.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     _output_args(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.add_argument("--host-devices", type=int, default=None, metavar="N",
+                   help="split the CPU into N XLA devices; the batches are sharded over them "
+                   "(default: one per core; 1: off; ignored if XLA_FLAGS sets a count)")
     g = r.add_argument_group(
         "several hosts", "run the same command on every host with the same options and "
         "its own --process-id; the batches are sharded over all hosts' devices and "
@@ -245,6 +248,9 @@ def _build_parser():
     t.add_argument("--space", choices=("quick", "paper"), default="quick")
     t.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--host-devices", type=int, default=None, metavar="N",
+                   help="split the CPU into N XLA devices and train each trial data-parallel "
+                   "over them (default: one per core; 1: off)")
     tc = sub.add_parser(
         "tune-controller", help="tune MPC weights and DYC gains: gradient vs Bayesian",
         description="Tune 4wisd-dyc's eight numbers (MPC Q = q_phi, q_y and R = r; DYC "
@@ -332,6 +338,11 @@ def rmse_table(results: dict, paper: dict | None = PAPER_TABLE_III) -> str:
 
 
 def _cmd_tune(a):
+    from jax4wis import hostcpu
+
+    if a.host_devices is not None and a.host_devices < 1:
+        raise UsageError(f"--host-devices must be >= 1, got {a.host_devices}")
+    hostcpu.request(a.host_devices)  # before JAX's first computation
     from jax4wis import tune
 
     if not os.path.isfile(os.path.join(a.data, "metadata.json")):
@@ -370,8 +381,11 @@ def _cmd_tune_controller(a):
 
 
 def _cmd_reproduce(a):
-    from jax4wis import reproduce
+    from jax4wis import hostcpu, reproduce
 
+    if a.host_devices is not None and a.host_devices < 1:
+        raise UsageError(f"--host-devices must be >= 1, got {a.host_devices}")
+    hostcpu.request(a.host_devices)  # before JAX's first computation
     kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed}
     if a.sweep is not None:
         if a.sweep < 0:

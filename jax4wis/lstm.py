@@ -242,10 +242,11 @@ def _chunk_bwd(w, b, wh_t, start, xc, dhc, dcarry):
 
     dcarry, dz = jax.lax.scan(bbody, dcarry, (dhc, a_c, f, p), reverse=True,
                               unroll=_UNROLL)
-    dz2 = dz.reshape(-1, 4 * hid)
-    d_w = rows.reshape(-1, w.shape[0]).T @ dz2       # [dWi; dWh] of the chunk: one matmul
+    # [dWi; dWh] of the chunk: one matmul over steps and batch rows (an einsum, not a
+    # reshape to (steps x batch) rows, keeps a batch sharded over devices apart)
+    d_w = jnp.einsum("tbi,tbk->ik", rows, dz)
     n_in = w.shape[0] - hid
-    return dcarry, d_w, dz2.sum(0), dz @ w[:n_in].T
+    return dcarry, d_w, dz.sum((0, 1)), dz @ w[:n_in].T
 
 
 def _bwd(res, cts):

@@ -63,6 +63,9 @@ def _parser(prog):
     p.add_argument("--restart", action="store_true",
                    help="start over instead of resuming what --out holds")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--host-devices", type=int, default=None, metavar="N",
+                   help="split the CPU into N XLA devices and train data-parallel over "
+                   "them (default: one per core; 1: off; ignored if XLA_FLAGS sets a count)")
     return p
 
 
@@ -89,6 +92,10 @@ def _config(a, rate_hz):
 def main(argv=None, prog="jax4wis train"):
     try:
         a = _parser(prog).parse_args(argv)
+        if a.host_devices is not None and a.host_devices < 1:
+            raise _UsageError(f"--host-devices must be >= 1, got {a.host_devices}")
+        from jax4wis import hostcpu
+        hostcpu.request(a.host_devices)  # before JAX's first computation
         meta_path = os.path.join(a.data, "metadata.json")
         if not os.path.isfile(meta_path):
             raise _UsageError(f"--data {a.data}: not a data set (no metadata.json)")

@@ -182,6 +182,24 @@ def _predict(params, norm, xs, config):
     return lstm.predict(est, xs, custom_vjp=False)
 
 
+def batch_placement(batch):
+    """Data parallelism for mini-batches of ``batch`` rows: over the largest number d of
+    ``jax.devices()`` that divides ``batch`` (on a CPU, as many as XLA was asked for:
+    ``jax4wis.hostcpu``). Returns (place_batch, place_replicated, d): the first shards an
+    array's leading axis over the d devices, the second copies a pytree to all of them;
+    both are the identity where d is 1. XLA partitions the compiled step by the inputs'
+    shardings and sums the gradient across devices: the same update as on one device, to
+    float32 rounding (measured: the same losses to 6 digits)."""
+    devs = jax.devices()
+    d = max(k for k in range(1, len(devs) + 1) if batch % k == 0)
+    if d == 1:
+        return (lambda a: a), (lambda t: t), 1
+    mesh = jax.sharding.Mesh(np.array(devs[:d]), ("batch",))
+    rows = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    every = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return (lambda a: jax.device_put(a, rows)), (lambda t: jax.device_put(t, every)), d
+
+
 def _sequences(data_dir, scenarios, config, batch):
     """Whole sequences of ``scenarios`` in batches of ``batch`` (the last padded with copies
     of its first row, so one compiled shape serves all): yields (x, y, n_real)."""
@@ -249,9 +267,11 @@ def _squared_errors(est_params, norm, config, data_dir, scenarios, batch=64, noi
     batch = min(batch, len(scenarios))
     std = jnp.asarray(input_noise_std(config, noise_case)) if noise_case else None
     root = jax.random.key(seed)
+    place, replicate, _ = batch_placement(batch)
+    est_params, norm = replicate((est_params, norm))
     for b0, (x, y, n) in zip(range(0, len(scenarios), batch),
                              _sequences(data_dir, scenarios, config, batch)):
-        x = jnp.asarray(x)
+        x = place(jnp.asarray(x))
         if std is not None:
             pos = list(scenarios[b0:b0 + n]) + [scenarios[b0]] * (len(x) - n)
             keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(pos))
@@ -474,6 +494,8 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
         pos = {"epoch": 0, "batch": 0, "iteration": 0, "best_val_loss": None,
                "best_val_rmse_N": None, "best_iteration": None, "loss_sum": 0.0,
                "loss_count": 0, "train_seconds": 0.0, "finished": False}
+    place, replicate, n_devices = batch_placement(cfg.mini_batch_size)
+    params, opt_state, norm = replicate((params, opt_state, norm))
     rows = _read_metrics(metrics_path, pos["iteration"])
     with open(metrics_path, "w") as f:  # drop lines logged after the checkpoint
         f.writelines(json.dumps(r, sort_keys=True) + "\n" for r in rows)
@@ -530,7 +552,8 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
                 next(batches)
             for b in range(skip, per_epoch):
                 x, y = next(batches)
-                new = _train_step(params, opt_state, norm, x, y, lr, threshold, net)
+                new = _train_step(params, opt_state, norm, place(x), place(y), lr, threshold,
+                                  net)
                 loss = float(new[2])
                 if not math.isfinite(loss):
                     raise TrainingDiverged(
@@ -567,7 +590,8 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
                "epochs_done": pos["epoch"], "best_iteration": pos["best_iteration"],
                "best_val_loss": pos["best_val_loss"], "best_val_rmse_N": pos["best_val_rmse_N"],
                "train_seconds": round(pos["train_seconds"], 3), "train_scenarios": len(train_sc),
-               "val_scenarios": len(val_sc), "out_dir": os.path.abspath(out_dir)}
+               "val_scenarios": len(val_sc), "data_parallel_devices": n_devices,
+               "out_dir": os.path.abspath(out_dir)}
     if rows:
         _plot(out_dir, rows)
     if stopped is None:

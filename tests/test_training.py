@@ -236,6 +236,40 @@ def test_script_trains(data, tmp_path, capsys):
     assert os.path.isfile(os.path.join(out, "eval_val.json"))
 
 
+def test_training_data_parallel_over_host_devices_equals_one_device(data, full_run, tmp_path):
+    """The script in a fresh interpreter with --host-devices 2 splits the CPU into two XLA
+    devices and shards every mini-batch over them: the same run as on one device (losses
+    to float32 rounding of the summed gradient)."""
+    import subprocess
+    import sys
+
+    out = str(tmp_path / "dp")
+    path = os.path.join(os.path.dirname(__file__), "..", "train", "train_lstm.py")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    argv = ["--data", data, "--out", out, "--epochs", "3", "--batch", "4", "--sequence-length",
+            "50", "--hidden", "12", "--seed", "1", "--lr", "0.01", "--validation-frequency",
+            "3", "--drop-period", "2", "--drop-factor", "0.5", "--no-progress",
+            "--host-devices", "2"]
+    p = subprocess.run([sys.executable, path, *argv], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout)["data_parallel_devices"] == 2
+    one, two = _rows(full_run[0]), _rows(out)
+    assert [r["iteration"] for r in two] == [r["iteration"] for r in one]
+    for key in ("train_loss", "val_loss", "val_rmse_N"):
+        np.testing.assert_allclose([r[key] for r in two], [r[key] for r in one], rtol=1e-4)
+
+
+def test_host_cpu_request_keeps_a_set_count_and_a_started_jax(monkeypatch):
+    from jax4wis import hostcpu
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
+    assert hostcpu.request(2) == 3
+    monkeypatch.setenv("XLA_FLAGS", "--foo")
+    jax.numpy.zeros(1).block_until_ready()  # JAX has started: XLA read its flags already
+    assert hostcpu.request(2) is None and os.environ["XLA_FLAGS"] == "--foo"
+
+
 def test_tune_runs_trials_records_failures_and_resumes(data, tmp_path):
     """GP-EI tuning over two hyperparameters with ``jax4wis.tune``: a mini-batch larger
     than the training windows (40) fails with its reason and the search goes on; the best

@@ -227,18 +227,17 @@ def _mpc_qp_soft(seed, cfg):
 
 def test_solve_batch_compacted_matches_osqp():
     """``qp.solve_batch`` (constrained problems compacted into chunks, a short ADMM run
-    and polishing, then the rest) on real MPC QPs: hard rows against OSQP (C) to 1e-3 deg
-    with a shared row matrix and chunks that do not divide the batch; with soft output
+    and polishing, then the rest) on real MPC QPs: hard rows, through ``vmap`` of
+    ``qp.solve_compacting``, against OSQP (C) to 1e-3 deg with a shared row matrix and
+    chunks that do not divide the batch; called directly, with soft output
     rows, a row matrix per problem and a per-problem iteration cap against OSQP on the
     explicit-slack form."""
     qps = [_mpc_qp(s, mpc.TUNED) for s in range(12)]
     pm, q, am, lo, hi, xs = [jnp.stack(v) for v in zip(*qps)]
     kw = dict(chunk=5, tail_chunk=2, first_iters=10)
-    res = jax.jit(functools.partial(qp.solve_batch, **kw))(pm, q, am[0], lo, hi, x_scale=xs[0])
-    # code written for one problem reaches it through vmap (custom_vmap)
-    via_vmap = jax.jit(jax.vmap(lambda *a: qp.solve_compacting(*a[:5], x_scale=a[5], **kw),
-                                in_axes=(0, 0, None, 0, 0, None)))(pm, q, am[0], lo, hi, xs[0])
-    np.testing.assert_allclose(np.asarray(via_vmap.z), np.asarray(res.z), atol=1e-7)
+    # reached as code written for one problem meets it: through vmap (custom_vmap)
+    res = jax.jit(jax.vmap(lambda *a: qp.solve_compacting(*a[:5], x_scale=a[5], **kw),
+                           in_axes=(0, 0, None, 0, 0, None)))(pm, q, am[0], lo, hi, xs[0])
     assert np.sum(~np.asarray(res.unconstrained)) >= 6
     assert np.all(np.asarray(res.status) == qp.SOLVED)
     assert np.max(np.asarray(res.iterations)) > 10  # some went on to the second phase

@@ -259,3 +259,25 @@ def test_failed_trials_recorded_and_search_goes_on(tmp_path):
     png = bo.plot_trials(res.trials, str(tmp_path / "fig7.png"))
     with open(png, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_output_warp_is_scipys_yeo_johnson_at_its_best_grid_exponent():
+    """``warp_outputs``: standardise, Yeo-Johnson at the grid exponent of largest
+    likelihood, standardise; against SciPy's transform and log-likelihood."""
+    from jax4wis.bayesopt import optimizer as bo_opt
+
+    rng = np.random.default_rng(3)
+    y = np.exp(2.0 * rng.normal(size=40))  # heavy right tail, like Rosenbrock's values
+    z = (y - y.mean()) / y.std()
+    for lam in (-1.5, 0.0, 0.5, 2.0):
+        np.testing.assert_allclose(bo_opt._yeo_johnson(z, lam), stats.yeojohnson(z, lam),
+                                   rtol=1e-12, atol=1e-12)
+    grid = np.linspace(-2.0, 2.0, 41)
+    lam = grid[np.argmax([stats.yeojohnson_llf(g, z) for g in grid])]
+    t = stats.yeojohnson(z, lam)
+    np.testing.assert_allclose(bo_opt.warp_outputs(y), (t - t.mean()) / t.std(), rtol=1e-9,
+                               atol=1e-12)
+    w = bo_opt.warp_outputs(y)
+    assert np.array_equal(np.argsort(w), np.argsort(y))       # monotone: same incumbent
+    assert abs(stats.skew(w)) < 0.6 * abs(stats.skew(y))      # the tail pulled in
+    np.testing.assert_allclose(bo_opt.warp_outputs(y, "none"), z)

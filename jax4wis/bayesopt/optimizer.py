@@ -80,6 +80,43 @@ def _check_seed(seed):
     return int(seed)
 
 
+def _standardise(y):
+    sd = float(np.std(y))
+    return (y - np.mean(y)) / (sd if sd > 0 else 1.0)
+
+
+def _yeo_johnson(y, lam):
+    out = np.empty_like(y)
+    pos = y >= 0
+    out[pos] = np.log1p(y[pos]) if abs(lam) < 1e-8 else ((1 + y[pos]) ** lam - 1) / lam
+    out[~pos] = (-np.log1p(-y[~pos]) if abs(lam - 2) < 1e-8
+                 else -((1 - y[~pos]) ** (2 - lam) - 1) / (2 - lam))
+    return out
+
+
+def warp_outputs(y, method="yeo-johnson"):
+    """Observed values as the GP sees them: standardised, then (``"yeo-johnson"``) the
+    Yeo-Johnson power transform whose exponent maximises the Gaussian likelihood of the
+    result (a grid over [-2, 2]), standardised again. Monotone, so the order of the
+    values (and the incumbent) is kept; it pulls in a heavy tail of bad values (e.g.
+    Rosenbrock's), which would otherwise flatten the standardised model where the good
+    values are. ``"none"``: standardised only."""
+    y = _standardise(np.asarray(y, np.float64))
+    if method == "none" or len(y) < 3 or np.std(y) == 0:
+        return y
+    logs = np.sign(y) * np.log1p(np.abs(y))
+    best, best_ll = 1.0, -np.inf
+    for lam in np.linspace(-2.0, 2.0, 41):
+        t = _yeo_johnson(y, lam)
+        v = np.var(t)
+        if not np.isfinite(v) or v <= 0:
+            continue
+        ll = -0.5 * len(y) * np.log(v) + (lam - 1.0) * np.sum(logs)
+        if ll > best_ll:
+            best, best_ll = lam, ll
+    return _standardise(_yeo_johnson(y, best))
+
+
 class Optimizer:
     """GP-EI minimiser with an ask/tell interface (the mutable shell around ``propose``).
 
@@ -145,11 +182,10 @@ class Optimizer:
         self._pending = (t, params, phase, lei, raw)
         return dict(params)
 
-    def _propose_gp(self, t, ok):
+    def _propose_gp(self, t, ok):  # noqa: C901
         x = np.stack([self.space.to_unit(tr.params) for tr in ok])
         y = np.array([tr.value for tr in ok], np.float64)
-        sd = float(np.std(y))
-        y = (y - np.mean(y)) / (sd if sd > 0 else 1.0)
+        y = warp_outputs(y, self.config.output_warp)
         n_pad = bucket(len(ok))
         xp = np.zeros((n_pad, self.space.ndim))
         xp[: len(ok)] = x

@@ -50,6 +50,8 @@ class BOConfig:
       mixed_rounds: continuous/integer alternations when both kinds are present.
       int_grid: integer columns with more values than this are searched on an even
         grid of this many values plus a neighbourhood of the current value.
+      output_warp: "yeo-johnson" (observed values power-transformed before the GP fit,
+        ``optimizer.warp_outputs``) or "none" (standardised only).
       gp: the surrogate's settings (``deterministic=False`` for noisy objectives).
     """
 
@@ -61,6 +63,7 @@ class BOConfig:
     mixed_rounds: int = 3
     int_grid: int = 32
     local_method: str = "lbfgs"
+    output_warp: str = "yeo-johnson"
     gp: gp.GPConfig = gp.GPConfig()
 
     def __post_init__(self):
@@ -73,6 +76,8 @@ class BOConfig:
             raise ValueError("n_local_starts must be <= n_candidates + 1")
         if self.local_steps < 0 or not self.local_lr > 0:
             raise ValueError("need local_steps >= 0 and local_lr > 0")
+        if self.output_warp not in ("yeo-johnson", "none"):
+            raise ValueError(f"output_warp: 'yeo-johnson' or 'none', got {self.output_warp!r}")
         if self.local_method not in ("lbfgs", "adam"):
             raise ValueError(f"local_method: 'lbfgs' or 'adam', got {self.local_method!r}")
         if not isinstance(self.gp, gp.GPConfig):

@@ -184,13 +184,14 @@ def _predict(params, norm, xs, config):
 
 def batch_placement(batch):
     """Data parallelism for mini-batches of ``batch`` rows: over the largest number d of
-    ``jax.devices()`` that divides ``batch`` (on a CPU, as many as XLA was asked for:
+    this process's devices (``jax.local_devices()``: under ``jax.distributed`` each host
+    trains on its own) that divides ``batch`` (on a CPU, as many as XLA was asked for:
     ``jax4wis.hostcpu``). Returns (place_batch, place_replicated, d): the first shards an
     array's leading axis over the d devices, the second copies a pytree to all of them;
     both are the identity where d is 1. XLA partitions the compiled step by the inputs'
     shardings and sums the gradient across devices: the same update as on one device, to
     float32 rounding (measured: the same losses to 6 digits)."""
-    devs = jax.devices()
+    devs = jax.local_devices()
     d = max(k for k in range(1, len(devs) + 1) if batch % k == 0)
     if d == 1:
         return (lambda a: a), (lambda t: t), 1

@@ -91,17 +91,22 @@ def test_paper_weight_qp_matches_osqp(seed):
 
 
 @functools.lru_cache(maxsize=None)  # several tests use the same QPs
-def _mpc_qp(seed, weights):
+def _mpc_qp_full(seed, weights, cfg=CFG):
+    """A real MPC QP near the steer limit (magnitude and rate bounds bind), with its soft
+    output rows: build_qp's (P, q, A, l, u, x_scale, soft)."""
     x0, u0, fx = _point(seed)
     u0 = jnp.clip(u0 * 6.0, -0.36, 0.36)  # near the 21 deg limit: magnitude and rate bounds bind
     phi, y, _ = apf.local_path(apf.Scene(), 30.0 + 4.0 * seed, float(x0[4]) + 1.0, x0[0], 16,
                                0.01)
     ref = jnp.stack([phi, y], 1).reshape(-1)
     a, b, f0 = mpc.linearize(P, x0, u0, fx)
-    f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(a, b, f0, x0, u0, CFG.dt)),
-                                       CFG.n_pred, CFG.n_ctrl)
-    return mpc.build_qp(CFG, weights, f_mat, h_mat, e_vec, jnp.concatenate([x0, u0]), ref,
-                        u0)[:6]
+    f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(a, b, f0, x0, u0, cfg.dt)),
+                                       cfg.n_pred, cfg.n_ctrl)
+    return mpc.build_qp(cfg, weights, f_mat, h_mat, e_vec, jnp.concatenate([x0, u0]), ref, u0)
+
+
+def _mpc_qp(seed, weights):
+    return _mpc_qp_full(seed, weights)[:6]
 
 
 @pytest.mark.parametrize("method", ["admm", "boxosqp"])
@@ -211,20 +216,6 @@ def test_random_box_qps_match_osqp():
         np.testing.assert_allclose(np.asarray(res.z, np.float64), ref_z, atol=2e-3)
 
 
-def _mpc_qp_soft(seed, cfg):
-    """A real MPC QP with its soft output rows (tight |Y| bound: the rows bind)."""
-    x0, u0, fx = _point(seed)
-    u0 = jnp.clip(u0 * 6.0, -0.36, 0.36)
-    phi, y, _ = apf.local_path(apf.Scene(), 30.0 + 4.0 * seed, float(x0[4]) + 1.0, x0[0], 16,
-                               0.01)
-    ref = jnp.stack([phi, y], 1).reshape(-1)
-    a, b, f0 = mpc.linearize(P, x0, u0, fx)
-    f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(a, b, f0, x0, u0, cfg.dt)),
-                                       cfg.n_pred, cfg.n_ctrl)
-    return mpc.build_qp(cfg, mpc.TUNED, f_mat, h_mat, e_vec, jnp.concatenate([x0, u0]), ref,
-                        u0)
-
-
 def test_solve_batch_compacted_matches_osqp():
     """``qp.solve_batch`` (constrained problems compacted into chunks, a short ADMM run
     and polishing, then the rest) on real MPC QPs: hard rows, through ``vmap`` of
@@ -250,7 +241,7 @@ def test_solve_batch_compacted_matches_osqp():
         assert np.all(az >= np.asarray(lo_i) - tol) and np.all(az <= np.asarray(hi_i) + tol)
 
     cfg = mpc.MPCConfig(y_max=0.5)
-    sq = [_mpc_qp_soft(s, cfg) for s in range(12)]
+    sq = [_mpc_qp_full(s, mpc.TUNED, cfg) for s in range(12)]  # tight |Y| bound: soft rows bind
     pm, q, am, lo, hi, xs = [jnp.stack([v[k] for v in sq]) for k in range(6)]
     soft = jax.tree.map(lambda *v: jnp.stack(v), *[v[6] for v in sq])
     kw = dict(rho=cfg.qp_rho, rho_soft=cfg.qp_rho_soft, tol=cfg.qp_tol)

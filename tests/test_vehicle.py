@@ -180,7 +180,9 @@ def test_gradients_match_finite_differences(params):
                                      vehicle.Command(steer, jnp.full((100, 4), 60.0)))
             return sT.y
 
-        grad = jax.jit(jax.grad(final_y, argnums=(0, 1)))
+        # forward mode (two inputs: it compiles in half the time of reverse mode); reverse
+        # mode through the plant is checked by tests/test_diff_loop.py
+        grad = jax.jit(jax.jacfwd(final_y, argnums=(0, 1)))
         f = jax.jit(final_y)
         mu0, amp0 = 0.3, units.deg(2.0)
         g_mu, g_amp = grad(mu0, amp0)

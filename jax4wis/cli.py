@@ -337,12 +337,18 @@ def rmse_table(results: dict, paper: dict | None = PAPER_TABLE_III) -> str:
     return "\n".join(lines)
 
 
-def _cmd_tune(a):
+def _host_devices(n):
+    """Split the CPU into ``n`` XLA devices (``jax4wis.hostcpu``) before JAX starts."""
     from jax4wis import hostcpu
 
-    if a.host_devices is not None and a.host_devices < 1:
-        raise UsageError(f"--host-devices must be >= 1, got {a.host_devices}")
-    hostcpu.request(a.host_devices)  # before JAX's first computation
+    try:
+        hostcpu.request(n)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+
+
+def _cmd_tune(a):
+    _host_devices(a.host_devices)
     from jax4wis import tune
 
     if not os.path.isfile(os.path.join(a.data, "metadata.json")):
@@ -381,11 +387,9 @@ def _cmd_tune_controller(a):
 
 
 def _cmd_reproduce(a):
-    from jax4wis import hostcpu, reproduce
+    _host_devices(a.host_devices)
+    from jax4wis import reproduce
 
-    if a.host_devices is not None and a.host_devices < 1:
-        raise UsageError(f"--host-devices must be >= 1, got {a.host_devices}")
-    hostcpu.request(a.host_devices)  # before JAX's first computation
     kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed}
     if a.sweep is not None:
         if a.sweep < 0:

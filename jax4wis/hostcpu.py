@@ -8,7 +8,7 @@ the devices run their halves at once: 1.8x the sequences per second on this 2-co
 (``bench/lstm.py``).
 
 The split must be asked for before JAX's first computation in the process (XLA reads its
-flags once); ``jax4wis train`` and ``jax4wis tune`` do it (``--host-devices``). It changes
+flags once); ``jax4wis train``, ``tune`` and ``reproduce`` do it (``--host-devices``). It changes
 only the CPU platform: on a GPU machine ``jax.devices()`` are still the GPUs.
 """
 
@@ -34,6 +34,8 @@ def request(n=None):
     choice is kept) or if JAX has computed something already in this process (XLA has
     read its flags; the environment of later subprocesses stays as it was). Returns the
     count in effect or asked for, or None if JAX had started without one."""
+    if n is not None and int(n) < 1:
+        raise ValueError(f"--host-devices must be >= 1, got {n}")
     flags = os.environ.get("XLA_FLAGS", "")
     m = re.search(_FLAG + r"=(\d+)", flags)
     if m:
@@ -41,8 +43,6 @@ def request(n=None):
     if _jax_started():
         return None
     n = (os.cpu_count() or 1) if n is None else int(n)
-    if n < 1:
-        raise ValueError(f"host devices: at least 1, got {n}")
     if n > 1:
         os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
     return n

@@ -142,14 +142,20 @@ def shard_batch(tree, n):
     if m != n:
         tree = jax.tree.map(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], m - n, 0)]), tree)
     if len(devs) > 1:
-        sharding = jax.sharding.NamedSharding(_mesh(), jax.sharding.PartitionSpec("batch"))
-
-        def place(v):
-            v = np.asarray(v)
-            return jax.make_array_from_callback(v.shape, sharding, lambda idx: v[idx])
-
-        tree = jax.tree.map(place, tree)
+        tree = _place(tree, jax.sharding.PartitionSpec("batch"))
     return tree, m
+
+
+def _place(tree, spec):
+    """Every leaf as a global array over all devices with ``spec``, each process filling
+    only its own devices' shards from its host copy."""
+    sharding = jax.sharding.NamedSharding(_mesh(), spec)
+
+    def place(v):
+        v = np.asarray(v)
+        return jax.make_array_from_callback(v.shape, sharding, lambda idx: v[idx])
+
+    return jax.tree.map(place, tree)
 
 
 def replicate(tree):
@@ -158,13 +164,7 @@ def replicate(tree):
     equal values: ``sync_from_first_process`` makes them so."""
     if len(jax.devices()) == 1:
         return tree
-    sharding = jax.sharding.NamedSharding(_mesh(), jax.sharding.PartitionSpec())
-
-    def place(v):
-        v = np.asarray(v)
-        return jax.make_array_from_callback(v.shape, sharding, lambda idx: v[idx])
-
-    return jax.tree.map(place, tree)
+    return _place(tree, jax.sharding.PartitionSpec())
 
 
 def sync_from_first_process(tree, what="LSTM"):
@@ -182,7 +182,7 @@ def sync_from_first_process(tree, what="LSTM"):
     sigs = np.asarray(multihost_utils.process_allgather(sig))
     if not np.all(sigs == sigs.flat[0]):
         raise RuntimeError(f"the processes built {what}s of different shapes; run with "
-                           "--pretrained (or one shared --lstm) under jax.distributed")
+                           "--pretrained under jax.distributed")
     leaves = multihost_utils.broadcast_one_to_all([np.asarray(l) for l in leaves])
     return jax.tree.unflatten(treedef, [np.asarray(l) for l in leaves])
 

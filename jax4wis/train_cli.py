@@ -92,10 +92,8 @@ def _config(a, rate_hz):
 def main(argv=None, prog="jax4wis train"):
     try:
         a = _parser(prog).parse_args(argv)
-        if a.host_devices is not None and a.host_devices < 1:
-            raise _UsageError(f"--host-devices must be >= 1, got {a.host_devices}")
         from jax4wis import hostcpu
-        hostcpu.request(a.host_devices)  # before JAX's first computation
+        hostcpu.request(a.host_devices)  # before JAX's first computation; ValueError: exit 2
         meta_path = os.path.join(a.data, "metadata.json")
         if not os.path.isfile(meta_path):
             raise _UsageError(f"--data {a.data}: not a data set (no metadata.json)")

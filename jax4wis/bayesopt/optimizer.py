@@ -182,7 +182,7 @@ class Optimizer:
         self._pending = (t, params, phase, lei, raw)
         return dict(params)
 
-    def _propose_gp(self, t, ok):  # noqa: C901
+    def _propose_gp(self, t, ok):
         x = np.stack([self.space.to_unit(tr.params) for tr in ok])
         y = np.array([tr.value for tr in ok], np.float64)
         y = warp_outputs(y, self.config.output_warp)

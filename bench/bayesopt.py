@@ -10,15 +10,20 @@ Same functions, seeds, budgets and initial-design size for every optimiser:
 Peers are optional (a separate environment; rows say "not installed"). Simple regret
 after k evaluations is ``min(f_1..f_k) - f*``; time per iteration is the optimiser's
 own wall time per GP-phase proposal (objective time excluded; ours after compilation,
-whose time is reported apart from a warm-up run on another seed).
+whose time is reported apart from a warm-up run on another seed). Seeds run one at a
+time, every optimiser in turn, so that a shared machine's drifting load falls on all
+of them alike.
 
     python bench/bayesopt.py                       # writes bench/results/bayesopt.json
     python bench/bayesopt.py --seeds 3 --functions branin --peers optuna-gp
+    python bench/bayesopt.py --peers --set local_steps=15 gp.n_screen=4 --out /tmp/b.json
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import importlib.metadata
 import json
 import math
@@ -70,8 +75,8 @@ FUNCTIONS = {
 
 
 # ---------------------------------------------------------------- runners
-def run_jax4wis(space, f, budget, seed, n_initial, buckets=None):
-    opt = bo.Optimizer(space, seed, n_initial=n_initial)
+def run_jax4wis(space, f, budget, seed, n_initial, buckets=None, config=bo.BOConfig()):
+    opt = bo.Optimizer(space, seed, n_initial=n_initial, config=config)
     values, times = [], []
     for _ in range(budget):
         t0 = time.perf_counter()
@@ -179,6 +184,30 @@ def _summary(runs, f_min, checkpoints):
     return out
 
 
+def parse_overrides(items):
+    """BOConfig from NAME=VALUE strings (``gp.NAME`` for the GP's settings); values are
+    Python literals, e.g. ``local_steps=20 gp.n_screen=4 gp.gtol=1e-3``."""
+    import ast
+
+    top, sub = {}, {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set wants NAME=VALUE, got {item!r}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        (sub if name.startswith("gp.") else top)[name.removeprefix("gp.")] = value
+    fields = {f.name for f in dataclasses.fields(bo.BOConfig)}
+    gp_fields = {f.name for f in dataclasses.fields(bo.GPConfig)}
+    bad = sorted(set(top) - fields) + sorted(f"gp.{k}" for k in set(sub) - gp_fields)
+    if bad:
+        raise SystemExit(f"--set: unknown settings {bad}; BOConfig has {sorted(fields)}, "
+                         f"GPConfig (gp.*) has {sorted(gp_fields)}")
+    return bo.BOConfig(**top, gp=bo.GPConfig(**sub))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--functions", nargs="+", default=list(FUNCTIONS), choices=FUNCTIONS)
@@ -190,10 +219,14 @@ def main(argv=None):
                     help="functions the peers run on (default: all of --functions); "
                     "skopt-gp and bayes_opt run only on the first of them")
     ap.add_argument("--out", default=os.path.join(_results.RESULTS, "bayesopt.json"))
+    ap.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
+                    help="jax4wis settings other than the defaults, e.g. local_steps=20 "
+                    "gp.n_screen=4 (BOConfig fields; gp.* for GPConfig)")
     ap.add_argument("--append", action="store_true",
                     help="keep rows of other functions already in --out (run the "
                     "functions one call at a time)")
     a = ap.parse_args(argv)
+    config = parse_overrides(a.set)
     import jax
 
     checkpoints = [k for k in (25, 50, 100) if k <= a.budget]
@@ -207,35 +240,46 @@ def main(argv=None):
         # warm-up on another seed: compiles every padding bucket the runs will use
         t0 = time.perf_counter()
         warm = []
-        run_jax4wis(space, f, a.budget, 10_000, a.n_initial, warm)
+        run_jax4wis(space, f, a.budget, 10_000, a.n_initial, warm, config)
         warm_total = time.perf_counter() - t0
         # compile time: first ask of each padding bucket minus that bucket's median
         compile_s = 0.0
         for bk in sorted({b for b, _ in warm}):
             ts = [t for b, t in warm if b == bk]
             compile_s += ts[0] - (float(np.median(ts[1:])) if len(ts) > 1 else 0.0)
-        runs = [run_jax4wis(space, f, a.budget, s, a.n_initial) for s in seeds]
-        row = {"function": fname, "optimizer": "jax4wis", "seeds": seeds,
-               "version": _version("jax4wis"),
-               "compile_s": round(compile_s, 2),
-               "warmup_run_s": round(warm_total, 2), **_summary(runs, f_min, checkpoints),
-               "best_values": [float(min(v)) for v, _ in runs]}
-        rows.append(row)
-        _print_row(row, checkpoints)
+        runners = {"jax4wis": lambda s: run_jax4wis(space, f, a.budget, s, a.n_initial,
+                                                    config=config)}
+        fn_rows = {"jax4wis": {"function": fname, "optimizer": "jax4wis", "seeds": seeds,
+                               "version": _version("jax4wis"),
+                               "compile_s": round(compile_s, 2),
+                               "warmup_run_s": round(warm_total, 2)}}
         for peer in a.peers:
             dist, runner = PEERS[peer]
-            row = {"function": fname, "optimizer": peer, "version": _version(dist)}
             if fname not in peer_fns or (peer != "optuna-gp" and fname != peer_fns[0]):
                 continue
-            if row["version"] is None:
-                row["status"] = "not installed"
+            fn_rows[peer] = {"function": fname, "optimizer": peer, "version": _version(dist)}
+            if fn_rows[peer]["version"] is None:
+                fn_rows[peer]["status"] = "not installed"
             else:
+                runners[peer] = functools.partial(
+                    lambda s, runner: runner(space, f, a.budget, s, a.n_initial),
+                    runner=runner)
+        # seed by seed, every optimiser in turn: a shared machine's load drifts, and
+        # this way each optimiser's times sample the same stretches of it
+        runs = {name: [] for name in runners}
+        for s in seeds:
+            for name in list(runners):
                 try:
-                    runs = [runner(space, f, a.budget, s, a.n_initial) for s in seeds]
-                    row.update({"seeds": seeds, **_summary(runs, f_min, checkpoints),
-                                "best_values": [float(min(v)) for v, _ in runs]})
+                    runs[name].append(runners[name](s))
                 except Exception as e:  # noqa: BLE001 (a broken peer is a row, not a crash)
-                    row["status"] = f"error: {type(e).__name__}: {e}"
+                    if name == "jax4wis":
+                        raise
+                    fn_rows[name]["status"] = f"error: {type(e).__name__}: {e}"
+                    del runners[name]
+        for name, row in fn_rows.items():
+            if "status" not in row:
+                row.update({"seeds": seeds, **_summary(runs[name], f_min, checkpoints),
+                            "best_values": [float(min(v)) for v, _ in runs[name]]})
             rows.append(row)
             _print_row(row, checkpoints)
     machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(),
@@ -247,7 +291,10 @@ def main(argv=None):
     result = {"benchmark": "bayesopt", "machine": machine,
               "config": {"functions": a.functions, "peer_functions": peer_fns,
                          "seeds": seeds, "budget": a.budget, "n_initial": a.n_initial,
-                         "checkpoints": checkpoints, "jax4wis_config": "BOConfig() defaults",
+                         "checkpoints": checkpoints,
+                         "jax4wis_config": ("BOConfig() defaults" if not a.set else
+                                            dataclasses.asdict(config)),
+                         "jax4wis_overrides": a.set,
                          "optuna": "GPSampler(deterministic_objective=True)",
                          "skopt": "gp_minimize(acq_func='EI')",
                          "bayes_opt": "ExpectedImprovement(xi=0)"},

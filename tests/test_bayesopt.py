@@ -87,6 +87,43 @@ def test_gp_fit_finite_with_duplicate_points_and_improves_objective():
     np.testing.assert_allclose(mean, y, atol=1e-2)  # near-interpolation, noise 1e-6
 
 
+# ---------------------------------------------------------------- ladder L-BFGS
+def _rosen(x):
+    return jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+
+
+def test_ladder_lbfgs_reaches_scipys_minima_holds_masked_and_skips_nan():
+    """The acquisition's minimiser against SciPy's L-BFGS-B: Rosenbrock's minimum in 2-D
+    and 4-D, a masked coordinate held (the 1-D minimum of the rest), and a region where
+    the function is NaN never entered."""
+    from scipy import optimize
+
+    from jax4wis.bayesopt.ladder import ladder_lbfgs
+
+    with jax.enable_x64(True):
+        run = jax.jit(lambda x0, m: ladder_lbfgs(_rosen, x0, 120, mask=m))
+        for x0 in ([-1.2, 1.0], [-1.0, 0.5, 1.5, -0.5]):
+            ref = optimize.minimize(lambda v: float(_rosen(jnp.asarray(v))), x0,
+                                    jac=lambda v: np.asarray(jax.grad(_rosen)(jnp.asarray(v))),
+                                    method="L-BFGS-B", options={"gtol": 1e-10})
+            x, f = run(jnp.asarray(x0), jnp.ones(len(x0)))
+            np.testing.assert_allclose(np.asarray(x), ref.x, atol=1e-5)
+            assert float(f) <= ref.fun + 1e-9
+        # x[0] held at 0.5: the minimum over x[1] of 100 (x1 - 0.25)^2 + 0.25 is 0.25
+        x, f = run(jnp.asarray([0.5, -2.0]), jnp.asarray([0.0, 1.0]))
+        assert float(x[0]) == 0.5
+        np.testing.assert_allclose([float(x[1]), float(f)], [0.25, 0.25], atol=1e-9)
+        # NaN beyond x0 > 0.9: the search stays in the finite region and still descends
+        nan_fun = lambda v: jnp.where(v[0] > 0.9, jnp.nan, _rosen(v))  # noqa: E731
+        x0 = jnp.asarray([-1.2, 1.0])
+        x, f = jax.jit(lambda x0: ladder_lbfgs(nan_fun, x0, 60))(x0)
+        assert np.isfinite(float(f)) and float(x[0]) <= 0.9
+        assert float(f) < 0.05 * float(_rosen(x0))
+        # zero steps: the start itself
+        x, f = jax.jit(lambda x0: ladder_lbfgs(_rosen, x0, 0))(x0)
+        assert np.array_equal(np.asarray(x), np.asarray(x0))
+
+
 # ---------------------------------------------------------------- EI
 def test_ei_and_log_ei_match_scipy_and_log_ei_stays_finite():
     rng = np.random.default_rng(2)

@@ -68,7 +68,11 @@ class GPConfig:
       signal_bounds: [-] (lo, hi) of s_f^2.
       n_screen: random starts (around the prior centre) scored at once before fitting.
       n_restarts: L-BFGS runs (one after the other), from the best-scored starts.
-      n_steps: L-BFGS iterations per run.
+      n_steps: most L-BFGS iterations per run.
+      gtol: a run stops early once every component of the gradient of the objective
+        (per observation, in the raw variables) is below this; the fit starts from the
+        previous proposal's, so a few iterations usually do (measured: 6-8 from a warm
+        start, 15 not always enough after the model changed).
       linesearch: "backtracking" (cheaper per step) or "zoom" (optax's default).
     """
 
@@ -82,7 +86,8 @@ class GPConfig:
     signal_bounds: tuple = (0.05, 20.0)
     n_screen: int = 16
     n_restarts: int = 1
-    n_steps: int = 15
+    n_steps: int = 30
+    gtol: float = 1e-4
     linesearch: str = "backtracking"
 
     def __post_init__(self):
@@ -94,6 +99,8 @@ class GPConfig:
             raise ValueError("need 0 < signal_bounds[0] < signal_bounds[1]")
         if not 1 <= self.n_restarts <= self.n_screen + 2 or self.n_steps < 1:
             raise ValueError("need 1 <= n_restarts <= n_screen + 2 and n_steps >= 1")
+        if not self.gtol >= 0:
+            raise ValueError(f"need gtol >= 0, got {self.gtol!r}")
         if self.linesearch not in ("backtracking", "zoom"):
             raise ValueError(f"linesearch must be 'backtracking' or 'zoom', "
                              f"got {self.linesearch!r}")
@@ -128,8 +135,13 @@ class Posterior(NamedTuple):
 
 def matern52(x1, x2, lengthscale, signal_var):
     """(n1, n2) Matern-5/2 ARD covariance between (n1, D) and (n2, D) inputs."""
-    d = (x1[:, None, :] - x2[None, :, :]) / lengthscale
-    r2 = jnp.sum(d * d, axis=-1)
+    # r^2 = |a|^2 + |b|^2 - 2 a.b (a matmul): XLA:CPU ran the (n1, n2, D) difference
+    # and its minor-axis sum 4-7x slower (forward), 3x (gradient). The cancellation
+    # error, ~1e-16 |a|^2 <= 1e-12 D at the length-scale floor, moves k by ~1e-12 s_f^2,
+    # far below the noise floor; clamping at 0 keeps duplicates at r = 0.
+    a, b = x1 / lengthscale, x2 / lengthscale
+    r2 = jnp.maximum(jnp.sum(a * a, axis=-1)[:, None] + jnp.sum(b * b, axis=-1)[None, :]
+                     - 2.0 * (a @ b.T), 0.0)
     # sqrt has an infinite derivative at 0: the double-where keeps gradients finite
     # (k is flat in r at r = 0, so the true derivative there is 0).
     pos = r2 > 0
@@ -206,7 +218,8 @@ def neg_log_posterior(raw, data: GPData, cfg: GPConfig):
     return -(log_marginal_likelihood(p, data) + log_prior(p, cfg)) / n_obs
 
 
-def _lbfgs(f, x0, n_steps, linesearch="zoom"):
+def _lbfgs(f, x0, n_steps, linesearch="zoom", gtol=0.0):
+    """L-BFGS from x0: at most n_steps iterations, fewer once |grad|_inf <= gtol."""
     if linesearch == "zoom":
         opt = optax.lbfgs()
     else:
@@ -214,13 +227,20 @@ def _lbfgs(f, x0, n_steps, linesearch="zoom"):
             max_backtracking_steps=12, store_grad=True))
     value_and_grad = optax.value_and_grad_from_state(f)
 
-    def step(carry, _):
-        x, state = carry
+    def step(carry):
+        x, state, k, _ = carry
         value, grad = value_and_grad(x, state=state)
         updates, state = opt.update(grad, state, x, value=value, grad=grad, value_fn=f)
-        return (optax.apply_updates(x, updates), state), None
+        gmax = jnp.max(jnp.where(jnp.isfinite(grad), jnp.abs(grad), jnp.inf))
+        # converged at x: keep x (the update from a tiny gradient is not applied)
+        done = gmax <= gtol
+        x = jnp.where(done, x, optax.apply_updates(x, updates))
+        return x, state, k + 1, done
 
-    (x, _), _ = jax.lax.scan(step, (x0, opt.init(x0)), None, length=n_steps)
+    def cond(carry):
+        return (carry[2] < n_steps) & ~carry[3]
+
+    x, *_ = jax.lax.while_loop(cond, step, (x0, opt.init(x0), 0, jnp.asarray(False)))
     return x, f(x)
 
 
@@ -229,7 +249,8 @@ def fit(key, data: GPData, cfg: GPConfig, warm=None):
 
     The prior centre, ``warm`` (the previous proposal's fit, when given) and
     ``cfg.n_screen`` random draws around the prior centre are scored in one batch
-    (vmapped); the ``cfg.n_restarts`` best run ``cfg.n_steps`` L-BFGS iterations and
+    (vmapped); the ``cfg.n_restarts`` best run L-BFGS (at most ``cfg.n_steps``
+    iterations, fewer once the gradient is below ``cfg.gtol``) and
     the best result is kept.
 
     Args:
@@ -250,8 +271,8 @@ def fit(key, data: GPData, cfg: GPConfig, warm=None):
     _, idx = jax.lax.top_k(-scores, cfg.n_restarts)
     # lax.map, not vmap: a batched line-search while_loop runs every start to the
     # slowest one's step count and costs several times the sum of sequential runs
-    raws, vals = jax.lax.map(lambda x0: _lbfgs(f, x0, cfg.n_steps, cfg.linesearch),
-                             pool[idx])
+    raws, vals = jax.lax.map(lambda x0: _lbfgs(f, x0, cfg.n_steps, cfg.linesearch,
+                                               cfg.gtol), pool[idx])
     vals = jnp.where(jnp.isfinite(vals), vals, jnp.inf)
     best = jnp.argmin(vals)
     return constrain(raws[best], cfg), raws[best], vals[best]

@@ -86,12 +86,20 @@ def _standardise(y):
 
 
 def _yeo_johnson(y, lam):
-    out = np.empty_like(y)
+    """Yeo-Johnson transform of y (n,) for each exponent: lam () -> (n,), (L, 1) -> (L, n)."""
+    lam = np.asarray(lam, np.float64)
     pos = y >= 0
-    out[pos] = np.log1p(y[pos]) if abs(lam) < 1e-8 else ((1 + y[pos]) ** lam - 1) / lam
-    out[~pos] = (-np.log1p(-y[~pos]) if abs(lam - 2) < 1e-8
-                 else -((1 - y[~pos]) ** (2 - lam) - 1) / (2 - lam))
-    return out
+    yp, yn = np.where(pos, y, 0.0), np.where(pos, 0.0, y)
+    l0 = np.abs(lam) < 1e-8
+    l2 = np.abs(lam - 2.0) < 1e-8
+    with np.errstate(divide="ignore", invalid="ignore"):  # the unused side of each where
+        t_pos = np.where(l0, np.log1p(yp), ((1 + yp) ** lam - 1) / np.where(l0, 1.0, lam))
+        t_neg = np.where(l2, -np.log1p(-yn),
+                         -((1 - yn) ** (2 - lam) - 1) / np.where(l2, 1.0, 2 - lam))
+    return np.where(pos, t_pos, t_neg)
+
+
+_WARP_GRID = np.linspace(-2.0, 2.0, 41)
 
 
 def warp_outputs(y, method="yeo-johnson"):
@@ -105,15 +113,11 @@ def warp_outputs(y, method="yeo-johnson"):
     if method == "none" or len(y) < 3 or np.std(y) == 0:
         return y
     logs = np.sign(y) * np.log1p(np.abs(y))
-    best, best_ll = 1.0, -np.inf
-    for lam in np.linspace(-2.0, 2.0, 41):
-        t = _yeo_johnson(y, lam)
-        v = np.var(t)
-        if not np.isfinite(v) or v <= 0:
-            continue
-        ll = -0.5 * len(y) * np.log(v) + (lam - 1.0) * np.sum(logs)
-        if ll > best_ll:
-            best, best_ll = lam, ll
+    with np.errstate(over="ignore", invalid="ignore"):
+        v = np.var(_yeo_johnson(y, _WARP_GRID[:, None]), axis=1)  # all exponents at once
+        ll = -0.5 * len(y) * np.log(v) + (_WARP_GRID - 1.0) * np.sum(logs)
+    ll = np.where(np.isfinite(v) & (v > 0), ll, -np.inf)
+    best = float(_WARP_GRID[np.argmax(ll)]) if np.any(np.isfinite(ll)) else 1.0
     return _standardise(_yeo_johnson(y, best))
 
 
@@ -145,6 +149,7 @@ class Optimizer:
         self.seed = _check_seed(seed)
         self.config = config
         self._trials: list[Trial] = []
+        self._units: list[np.ndarray] = []  # each trial's point in the unit cube
         self._pending = None  # (index, params, phase, log_ei, gp_raw)
         self._centre = None  # GP prior centre (raw), computed on first use
         self._candidates = qmc.halton(config.n_candidates, space.ndim, self.seed, stream=0)
@@ -183,7 +188,7 @@ class Optimizer:
         return dict(params)
 
     def _propose_gp(self, t, ok):
-        x = np.stack([self.space.to_unit(tr.params) for tr in ok])
+        x = np.stack([u for u, tr in zip(self._units, self._trials) if tr.status == "ok"])
         y = np.array([tr.value for tr in ok], np.float64)
         y = warp_outputs(y, self.config.output_warp)
         n_pad = bucket(len(ok))
@@ -226,7 +231,7 @@ class Optimizer:
             recorded as failed with the value as the reason).
           wall_s: [s] evaluation time, stored in the log.
         """
-        self.space.to_unit(params)  # validates names, types and bounds
+        u = self.space.to_unit(params)  # validates names, types and bounds
         if value is not None:
             v = _as_float(value)
             if v is None:
@@ -247,6 +252,7 @@ class Optimizer:
                       None if value is not None else str(reason),
                       None if wall_s is None else float(wall_s), phase, lei, raw)
         self._trials.append(trial)
+        self._units.append(u)
         self._pending = None
         return trial
 
@@ -255,8 +261,9 @@ class Optimizer:
         if trial.index != len(self._trials):
             raise ValueError(f"log trial indices are not consecutive: got {trial.index}, "
                              f"expected {len(self._trials)}")
-        self.space.to_unit(trial.params)
+        u = self.space.to_unit(trial.params)
         self._trials.append(trial)
+        self._units.append(u)
         self._pending = None
 
 

@@ -6,12 +6,13 @@
 2. Score ``candidates`` (a scrambled Halton set, rotated by a random shift drawn from
    ``key``; integer columns at cell centres) and the incumbent by ln EI.
 3. Local search from the incumbent and the best candidates, vmapped over starts:
-   rounds of L-BFGS ascent of ln EI (on the logit of the continuous columns; projected
-   Adam as an option) on the continuous columns (integers held)
-   alternating with a coordinate search over each integer column's values (all values
-   when there are at most ``int_grid``, else an even grid of ``int_grid`` values plus
-   the current value +- 1, 2, 4, ...), as Optuna's GP sampler alternates continuous and
-   discrete moves. Integers never leave their cell centres, so nothing is rounded after
+   rounds of L-BFGS ascent of ln EI on the logit of the continuous columns (by default
+   with a ladder of step sizes evaluated at once instead of a line search,
+   ``ladder.ladder_lbfgs``; optax's zoom line search or projected Adam as options),
+   integers held, alternating with a coordinate search over each integer column's
+   values (all values when there are at most ``int_grid``, else an even grid of
+   ``int_grid`` values plus the current value +- 1, 2, 4, ...), as Optuna's GP sampler
+   alternates continuous and discrete moves. Integers never leave their cell centres, so nothing is rounded after
    the fact and a proposal is exactly what the acquisition scored.
 4. Return the best point found (never worse than the best candidate).
 
@@ -29,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jax4wis.bayesopt import acquisition, gp
+from jax4wis.bayesopt import acquisition, gp, ladder
 from jax4wis.bayesopt.space import Space
 
 
@@ -42,10 +43,14 @@ class BOConfig:
       n_candidates: quasi-random points scored per proposal.
       n_local_starts: local searches per proposal (incumbent + best candidates).
       local_steps: steps on the continuous columns per local search (per round).
-      local_method: "lbfgs" (default: L-BFGS with a zoom line search on the logit of the
-        continuous columns, which keeps iterates inside the box) or "adam" (projected
-        Adam, the earlier default, with ``local_lr``; measured: it stalled about 2e-3
-        from Hartmann6's optimum, L-BFGS reached 6e-5, bench/README.md).
+      local_method: how the continuous columns are searched, always on their logit
+        (which keeps iterates inside the box): "lbfgs-ladder" (default: L-BFGS whose
+        step is the best of a ladder of step sizes evaluated at once,
+        ``ladder.ladder_lbfgs``; no while loop, so the vmapped starts cost one batched
+        evaluation per step), "lbfgs" (optax's L-BFGS with its zoom line search, the
+        previous default) or "adam" (projected Adam in the unit cube with ``local_lr``;
+        measured: it stalled about 2e-3 from Hartmann6's optimum, L-BFGS reached 6e-5,
+        bench/README.md).
       local_lr: [unit cube] initial Adam step (cosine decay to 1% of it; "adam" only).
       mixed_rounds: continuous/integer alternations when both kinds are present.
       int_grid: integer columns with more values than this are searched on an even
@@ -62,7 +67,7 @@ class BOConfig:
     local_lr: float = 0.03
     mixed_rounds: int = 3
     int_grid: int = 32
-    local_method: str = "lbfgs"
+    local_method: str = "lbfgs-ladder"
     output_warp: str = "yeo-johnson"
     gp: gp.GPConfig = gp.GPConfig()
 
@@ -78,8 +83,9 @@ class BOConfig:
             raise ValueError("need local_steps >= 0 and local_lr > 0")
         if self.output_warp not in ("yeo-johnson", "none"):
             raise ValueError(f"output_warp: 'yeo-johnson' or 'none', got {self.output_warp!r}")
-        if self.local_method not in ("lbfgs", "adam"):
-            raise ValueError(f"local_method: 'lbfgs' or 'adam', got {self.local_method!r}")
+        if self.local_method not in ("lbfgs-ladder", "lbfgs", "adam"):
+            raise ValueError(f"local_method: 'lbfgs-ladder', 'lbfgs' or 'adam', "
+                             f"got {self.local_method!r}")
         if not isinstance(self.gp, gp.GPConfig):
             raise ValueError("BOConfig.gp must be a GPConfig")
 
@@ -188,10 +194,22 @@ def _local_search(score, u0, space: Space, cfg: BOConfig):
         # never worse than the start
         return jnp.where(score(to_u(z)) >= score(u), to_u(z), u)
 
+    def ascend_ladder(u):
+        eps = 1e-9
+        fixed = u
+
+        def to_u(z):
+            return jnp.where(cont > 0, jax.nn.sigmoid(z), fixed)
+
+        z0 = jnp.log(jnp.clip(u, eps, 1 - eps)) - jnp.log1p(-jnp.clip(u, eps, 1 - eps))
+        z, _ = ladder.ladder_lbfgs(lambda z: -score(to_u(z)), z0, steps, mask=cont)
+        return jnp.where(score(to_u(z)) >= score(u), to_u(z), u)
+
+    ascenders = {"lbfgs-ladder": ascend_ladder, "lbfgs": ascend_lbfgs, "adam": ascend}
     u = u0
     for _ in range(rounds):
         if steps:
-            u = ascend_lbfgs(u) if cfg.local_method == "lbfgs" else ascend(u)
+            u = ascenders[cfg.local_method](u)
         for i, a, b, lo, hi, lg in ints:
             cand_u = _int_candidates(u[i], a, b, lo, hi, lg, cfg.int_grid)
             pts = jnp.broadcast_to(u, (cand_u.shape[0], u.shape[0])).at[:, i].set(cand_u)

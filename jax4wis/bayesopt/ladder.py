@@ -8,8 +8,9 @@ before the first pair) and evaluates ``fun`` and its gradient at ``x + t a_j d``
 whole ladder ``a_j = 2, 1, 1/2, ..., 2^(2 - n_ladder)`` at once (vmapped). The lowest
 value is accepted if it is below the current one (monotone descent; the pair enters the
 memory when ``s.y > 0``). When no rung improves, the point is kept, the memory cleared
-and the scale ``t`` divided by ``2^n_ladder``, so the next ladder continues below the
-last rung; a success resets ``t`` to 1.
+and the scale ``t`` multiplied by ``2^(1 - n_ladder)``, so the next ladder (steepest
+descent) starts at the last one's bottom rung and goes on below it; a success resets
+``t`` to 1.
 
 Why: a line search is a ``while_loop`` whose trip count differs from start to start;
 vmapped over many starts it runs to the slowest one, and on XLA:CPU its body (several

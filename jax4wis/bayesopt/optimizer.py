@@ -182,15 +182,15 @@ class Optimizer:
                                            stream=1)[0])
             params, phase, lei, raw = self.space.from_unit(u), "initial", None, None
         else:
-            u, lei, raw = self._propose_gp(t, ok)
+            u, lei, raw = self._propose_gp(t)
             params, phase = self.space.from_unit(u), "gp"
         self._pending = (t, params, phase, lei, raw)
         return dict(params)
 
-    def _propose_gp(self, t, ok):
-        x = np.stack([u for u, tr in zip(self._units, self._trials) if tr.status == "ok"])
-        y = np.array([tr.value for tr in ok], np.float64)
-        y = warp_outputs(y, self.config.output_warp)
+    def _propose_gp(self, t):
+        ok = [(u, tr.value) for u, tr in zip(self._units, self._trials) if tr.status == "ok"]
+        x = np.stack([u for u, _ in ok])
+        y = warp_outputs(np.array([v for _, v in ok], np.float64), self.config.output_warp)
         n_pad = bucket(len(ok))
         xp = np.zeros((n_pad, self.space.ndim))
         xp[: len(ok)] = x

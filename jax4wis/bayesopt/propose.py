@@ -12,8 +12,9 @@
    integers held, alternating with a coordinate search over each integer column's
    values (all values when there are at most ``int_grid``, else an even grid of
    ``int_grid`` values plus the current value +- 1, 2, 4, ...), as Optuna's GP sampler
-   alternates continuous and discrete moves. Integers never leave their cell centres, so nothing is rounded after
-   the fact and a proposal is exactly what the acquisition scored.
+   alternates continuous and discrete moves. Integers never leave their cell centres,
+   so nothing is rounded after the fact and a proposal is exactly what the acquisition
+   scored.
 4. Return the best point found (never worse than the best candidate).
 
 Everything is float64: call inside ``jax.enable_x64(True)``.
@@ -161,14 +162,16 @@ def _local_search(score, u0, space: Space, cfg: BOConfig):
         (u_last, _, u_best, f_best), _ = jax.lax.scan(body, init, None, length=steps)
         return jnp.where(score(u_last) > f_best, u_last, u_best)
 
-    def ascend_lbfgs(u):
-        # L-BFGS on the logit of the continuous columns (the box is open: the logit
-        # keeps every iterate inside), integer columns held; the best point is kept
-        eps = 1e-9
-        fixed = u
+    def logit_frame(u):
+        """The continuous columns' logit at u, and its inverse with the integer columns
+        held at u (the box is open: the logit keeps every iterate inside)."""
+        uc = jnp.clip(u, 1e-9, 1 - 1e-9)
+        return (jnp.log(uc) - jnp.log1p(-uc),
+                lambda z: jnp.where(cont > 0, jax.nn.sigmoid(z), u))
 
-        def to_u(z):
-            return jnp.where(cont > 0, jax.nn.sigmoid(z), fixed)
+    def ascend_lbfgs(u):
+        # optax L-BFGS (zoom line search) on the logit; the best point is kept
+        z0, to_u = logit_frame(u)
 
         def neg(z):
             v = score(to_u(z))
@@ -176,7 +179,6 @@ def _local_search(score, u0, space: Space, cfg: BOConfig):
 
         opt = optax.lbfgs(memory_size=10)
         vg = optax.value_and_grad_from_state(neg)
-        z0 = jnp.log(jnp.clip(u, eps, 1 - eps)) - jnp.log1p(-jnp.clip(u, eps, 1 - eps))
 
         def body(carry, _):
             z, state, z_best, f_best = carry
@@ -195,14 +197,9 @@ def _local_search(score, u0, space: Space, cfg: BOConfig):
         return jnp.where(score(to_u(z)) >= score(u), to_u(z), u)
 
     def ascend_ladder(u):
-        eps = 1e-9
-        fixed = u
-
-        def to_u(z):
-            return jnp.where(cont > 0, jax.nn.sigmoid(z), fixed)
-
-        z0 = jnp.log(jnp.clip(u, eps, 1 - eps)) - jnp.log1p(-jnp.clip(u, eps, 1 - eps))
+        z0, to_u = logit_frame(u)
         z, _ = ladder.ladder_lbfgs(lambda z: -score(to_u(z)), z0, steps, mask=cont)
+        # never worse than the start (u itself, not its clipped logit's image)
         return jnp.where(score(to_u(z)) >= score(u), to_u(z), u)
 
     ascenders = {"lbfgs-ladder": ascend_ladder, "lbfgs": ascend_lbfgs, "adam": ascend}

@@ -59,6 +59,16 @@ def hartmann6(p):
     return float(-np.sum(_H6_ALPHA * np.exp(-np.sum(_H6_A * (x - _H6_P) ** 2, axis=1))))
 
 
+_H3_A = np.array([[3.0, 10, 30], [0.1, 10, 35], [3.0, 10, 30], [0.1, 10, 35]])
+_H3_P = 1e-4 * np.array([[3689, 1170, 2673], [4699, 4387, 7470], [1091, 8732, 5547],
+                         [381, 5743, 8828]])
+
+
+def hartmann3(p):
+    x = np.array([p[f"x{i}"] for i in range(3)])
+    return float(-np.sum(_H6_ALPHA * np.exp(-np.sum(_H3_A * (x - _H3_P) ** 2, axis=1))))
+
+
 def rosenbrock4(p):
     x = np.array([p[f"x{i}"] for i in range(4)])
     return float(np.sum(100 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2))
@@ -69,6 +79,8 @@ FUNCTIONS = {
                0.397887357729739),
     "hartmann6": (bo.Space(tuple(bo.Real(f"x{i}", 0.0, 1.0) for i in range(6))),
                   hartmann6, -3.32236801141551),
+    "hartmann3": (bo.Space(tuple(bo.Real(f"x{i}", 0.0, 1.0) for i in range(3))),
+                  hartmann3, -3.86278214782076),
     "rosenbrock4": (bo.Space(tuple(bo.Real(f"x{i}", -5.0, 10.0) for i in range(4))),
                     rosenbrock4, 0.0),
 }

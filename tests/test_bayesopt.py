@@ -1,5 +1,6 @@
 """GP-EI Bayesian optimiser: references (NumPy GP, SciPy EI), invariants, end to end."""
 
+import dataclasses
 import json
 import math
 
@@ -77,11 +78,16 @@ def test_gp_fit_finite_with_duplicate_points_and_improves_objective():
         data = _padded(x, y, 32)
         cfg = gp.GPConfig()
         p, raw, nlp = jax.jit(lambda k, d: gp.fit(k, d, cfg))(jax.random.key(0), data)
+        # one L-BFGS run (the best-screened start) instead of cfg.n_restarts_small: the
+        # restarts include that run, so they can only lower the objective
+        one = dataclasses.replace(cfg, n_restarts_small=1)
+        nlp_one = float(jax.jit(lambda k, d: gp.fit(k, d, one))(jax.random.key(0), data)[2])
         start = gp.neg_log_posterior(gp.prior_centre(2, cfg), data, cfg)
         mean, var = gp.predict(gp.posterior(p, data), jnp.asarray(x))
         nlp, start = float(nlp), float(start)
         mean, var = np.asarray(mean), np.asarray(var)
     assert np.isfinite(nlp) and nlp <= start
+    assert cfg.n_restarts_small > 1 and nlp <= nlp_one
     assert np.all(np.isfinite(mean)) and np.all(var > 0)
     assert np.all(np.asarray(p.lengthscale) >= cfg.lengthscale_floor)
     np.testing.assert_allclose(mean, y, atol=1e-2)  # near-interpolation, noise 1e-6
@@ -168,6 +174,8 @@ def test_ei_and_log_ei_match_scipy_and_log_ei_stays_finite():
     lambda: bo.Space((bo.Real("x", 0.0, 1.0), (0.0, 1.0))),
     lambda: bo.Optimizer(BRANIN, seed=-1),
     lambda: bo.BOConfig(n_initial=0),
+    lambda: gp.GPConfig(n_restarts_small=0),
+    lambda: gp.GPConfig(n_restarts=19),
 ])
 def test_bad_definitions_refused(make):
     with pytest.raises(ValueError):
@@ -222,14 +230,16 @@ def _mixed_objective(p):
 
 def test_integers_only_proposed_as_integers_and_log_dims_in_bounds():
     opt = bo.Optimizer(MIXED, seed=0, n_initial=5)
-    for _ in range(12):
+    for _ in range(20):
         p = opt.ask()
         assert type(p["k"]) is int and 3 <= p["k"] <= 10
         assert type(p["seq"]) is int and 5000 <= p["seq"] <= 10000
         assert 1e-3 <= p["lr"] <= 1e-2 and 0.2 <= p["f"] <= 0.4
         opt.tell(p, _mixed_objective(p))
-    assert [t.phase for t in opt.trials].count("gp") == 7
-    assert opt.best.value < 0.5  # learning something (initial design alone: ~1)
+    assert [t.phase for t in opt.trials].count("gp") == 15
+    # learning something: the initial design's best here is 0.64 (measured over seeds
+    # 0-7: the median best after 12 trials 0.05-0.09, after 20 below 1e-3)
+    assert opt.best.value < 0.5
     # inside jit, integer columns sit at cell centres
     with jax.enable_x64(True):
         u = snap(jnp.asarray(qmc.halton(50, 4, seed=1)), MIXED)

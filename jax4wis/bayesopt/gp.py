@@ -68,6 +68,12 @@ class GPConfig:
       signal_bounds: [-] (lo, hi) of s_f^2.
       n_screen: random starts (around the prior centre) scored at once before fitting.
       n_restarts: L-BFGS runs (one after the other), from the best-scored starts.
+      n_restarts_small: the same while the data are padded to at most ``small_n``
+        points: with few observations the likelihood has several optima, the warm start
+        from the last fit can sit in the wrong one, and a small Gram matrix makes extra
+        runs cheap.
+      small_n: padded size up to which ``n_restarts_small`` applies (32: the first
+        bucket).
       n_steps: most L-BFGS iterations per run.
       gtol: a run stops early once every component of the gradient of the objective
         (per observation, in the raw variables) is below this; the fit starts from the
@@ -86,6 +92,8 @@ class GPConfig:
     signal_bounds: tuple = (0.05, 20.0)
     n_screen: int = 16
     n_restarts: int = 1
+    n_restarts_small: int = 3
+    small_n: int = 32
     n_steps: int = 30
     gtol: float = 1e-4
     linesearch: str = "backtracking"
@@ -97,8 +105,11 @@ class GPConfig:
             raise ValueError("need 0 < lengthscale_floor < lengthscale_max")
         if not 0 < self.signal_bounds[0] < self.signal_bounds[1]:
             raise ValueError("need 0 < signal_bounds[0] < signal_bounds[1]")
-        if not 1 <= self.n_restarts <= self.n_screen + 2 or self.n_steps < 1:
-            raise ValueError("need 1 <= n_restarts <= n_screen + 2 and n_steps >= 1")
+        for name in ("n_restarts", "n_restarts_small"):
+            if not 1 <= getattr(self, name) <= self.n_screen + 2:
+                raise ValueError(f"need 1 <= {name} <= n_screen + 2")
+        if self.n_steps < 1 or self.small_n < 0:
+            raise ValueError("need n_steps >= 1 and small_n >= 0")
         if not self.gtol >= 0:
             raise ValueError(f"need gtol >= 0, got {self.gtol!r}")
         if self.linesearch not in ("backtracking", "zoom"):
@@ -249,7 +260,8 @@ def fit(key, data: GPData, cfg: GPConfig, warm=None):
 
     The prior centre, ``warm`` (the previous proposal's fit, when given) and
     ``cfg.n_screen`` random draws around the prior centre are scored in one batch
-    (vmapped); the ``cfg.n_restarts`` best run L-BFGS (at most ``cfg.n_steps``
+    (vmapped); the ``cfg.n_restarts`` best (``cfg.n_restarts_small`` for data padded
+    to at most ``cfg.small_n`` points) run L-BFGS (at most ``cfg.n_steps``
     iterations, fewer once the gradient is below ``cfg.gtol``) and
     the best result is kept.
 
@@ -268,7 +280,8 @@ def fit(key, data: GPData, cfg: GPConfig, warm=None):
     f = lambda raw: neg_log_posterior(raw, data, cfg)  # noqa: E731
     scores = jax.vmap(f)(pool)
     scores = jnp.where(jnp.isfinite(scores), scores, jnp.inf)
-    _, idx = jax.lax.top_k(-scores, cfg.n_restarts)
+    n_runs = cfg.n_restarts_small if data.x.shape[0] <= cfg.small_n else cfg.n_restarts
+    _, idx = jax.lax.top_k(-scores, n_runs)
     # lax.map, not vmap: a batched line-search while_loop runs every start to the
     # slowest one's step count and costs several times the sum of sequential runs
     raws, vals = jax.lax.map(lambda x0: _lbfgs(f, x0, cfg.n_steps, cfg.linesearch,

@@ -51,12 +51,16 @@ _H6_P = 1e-4 * np.array([[1312, 1696, 5569, 124, 8283, 5886],
                          [2329, 4135, 8307, 3736, 1004, 9991],
                          [2348, 1451, 3522, 2883, 3047, 6650],
                          [4047, 8828, 8732, 5743, 1091, 381]])
-_H6_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
+_HARTMANN_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])  # the same for Hartmann3 and 6
+
+
+def _hartmann(p, a, pp):
+    x = np.array([p[f"x{i}"] for i in range(a.shape[1])])
+    return float(-np.sum(_HARTMANN_ALPHA * np.exp(-np.sum(a * (x - pp) ** 2, axis=1))))
 
 
 def hartmann6(p):
-    x = np.array([p[f"x{i}"] for i in range(6)])
-    return float(-np.sum(_H6_ALPHA * np.exp(-np.sum(_H6_A * (x - _H6_P) ** 2, axis=1))))
+    return _hartmann(p, _H6_A, _H6_P)
 
 
 _H3_A = np.array([[3.0, 10, 30], [0.1, 10, 35], [3.0, 10, 30], [0.1, 10, 35]])
@@ -65,8 +69,7 @@ _H3_P = 1e-4 * np.array([[3689, 1170, 2673], [4699, 4387, 7470], [1091, 8732, 55
 
 
 def hartmann3(p):
-    x = np.array([p[f"x{i}"] for i in range(3)])
-    return float(-np.sum(_H6_ALPHA * np.exp(-np.sum(_H3_A * (x - _H3_P) ** 2, axis=1))))
+    return _hartmann(p, _H3_A, _H3_P)
 
 
 def rosenbrock4(p):

@@ -68,6 +68,58 @@ def test_gp_posterior_and_likelihood_match_numpy_closed_form():
     assert jnp.ones(1).dtype == jnp.float32  # the global config is untouched
 
 
+def test_gp_likelihood_gradient_matches_autodiff_and_numpy_differences():
+    # the hand-written gradient (gp._lml's custom VJP) against (a) JAX autodiff of the
+    # same likelihood written with solve/slogdet and (b) central differences of the
+    # NumPy closed form; padded rows must get no gradient
+    rng = np.random.default_rng(3)
+    n, d = 11, 3
+    x, y = rng.uniform(size=(n, d)), rng.normal(size=n)
+    x[4] = x[2]  # a duplicate: r = 0 off the diagonal
+    ls, sf2, sn2 = np.array([0.4, 0.9, 1.7]), 1.4, 2e-3
+
+    def np_lml(ls, sf2, sn2, x, y):
+        k = _np_matern(x, x, ls, sf2) + sn2 * np.eye(len(y))
+        return -0.5 * y @ np.linalg.solve(k, y) - 0.5 * np.linalg.slogdet(k)[1]
+
+    def jnp_lml(ls, sf2, sn2, x, y):
+        diff = (x[:, None] - x[None]) / ls
+        r = jnp.sqrt(jnp.sum(diff ** 2, -1) + 1e-300)
+        k = sf2 * (1 + math.sqrt(5) * r + 5 / 3 * r ** 2) * jnp.exp(-math.sqrt(5) * r)
+        k = k + sn2 * jnp.eye(len(y))
+        return -0.5 * y @ jnp.linalg.solve(k, y) - 0.5 * jnp.linalg.slogdet(k)[1]
+
+    args = (ls, sf2, sn2, x, y)
+    with jax.enable_x64(True):
+        data = _padded(x, y, 16)
+
+        def ours(ls, sf2, sn2, xp, yp):
+            p = gp.GPParams(ls, sf2, sn2)
+            return gp.log_marginal_likelihood(p, gp.GPData(xp, yp, data.mask))
+
+        g = jax.jit(jax.grad(ours, argnums=range(5)))(jnp.asarray(ls), jnp.asarray(sf2),
+                                             jnp.asarray(sn2), data.x, data.y)
+        g_ad = jax.jit(jax.grad(jnp_lml, argnums=range(5)))(*map(jnp.asarray, args))
+    g = [np.asarray(v) for v in g]
+    np.testing.assert_array_equal(g[3][n:], 0.0)
+    np.testing.assert_array_equal(g[4][n:], 0.0)
+    g = g[:3] + [g[3][:n], g[4][:n]]
+    for ours_i, ad_i in zip(g, g_ad):
+        np.testing.assert_allclose(ours_i, ad_i, rtol=1e-8, atol=1e-8 * np.max(np.abs(ad_i)))
+    for i, ours_i in enumerate(g):  # central differences, relative step 1e-6
+        base = np.atleast_1d(np.asarray(args[i], float))
+        fd = np.zeros(base.size)
+        for j in range(base.size):
+            h = 1e-6 * max(abs(base.flat[j]), 1e-2)
+            plus, minus = base.copy(), base.copy()
+            plus.flat[j] += h
+            minus.flat[j] -= h
+            at = lambda v: [*args[:i], v.reshape(np.shape(args[i])), *args[i + 1:]]  # noqa: E731
+            fd[j] = (np_lml(*at(plus)) - np_lml(*at(minus))) / (2 * h)
+        np.testing.assert_allclose(np.ravel(ours_i), fd, rtol=1e-5,
+                                   atol=1e-6 * np.max(np.abs(fd)))
+
+
 def test_gp_fit_finite_with_duplicate_points_and_improves_objective():
     rng = np.random.default_rng(1)
     x = rng.uniform(size=(10, 2))

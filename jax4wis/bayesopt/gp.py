@@ -144,8 +144,8 @@ class Posterior(NamedTuple):
     chol_inv: jax.Array  # (N, N) its inverse: predictions are then matmuls only
 
 
-def matern52(x1, x2, lengthscale, signal_var):
-    """(n1, n2) Matern-5/2 ARD covariance between (n1, D) and (n2, D) inputs."""
+def _scaled_distance(x1, x2, lengthscale):
+    """Inputs over the length scales a = x1 / l, b = x2 / l, and r (n1, n2), r^2."""
     # r^2 = |a|^2 + |b|^2 - 2 a.b (a matmul): XLA:CPU ran the (n1, n2, D) difference
     # and its minor-axis sum 4-7x slower (forward), 3x (gradient). The cancellation
     # error, ~1e-16 |a|^2 <= 1e-12 D at the length-scale floor, moves k by ~1e-12 s_f^2,
@@ -157,6 +157,12 @@ def matern52(x1, x2, lengthscale, signal_var):
     # (k is flat in r at r = 0, so the true derivative there is 0).
     pos = r2 > 0
     r = jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
+    return a, r, r2
+
+
+def matern52(x1, x2, lengthscale, signal_var):
+    """(n1, n2) Matern-5/2 ARD covariance between (n1, D) and (n2, D) inputs."""
+    _, r, r2 = _scaled_distance(x1, x2, lengthscale)
     return signal_var * (1.0 + SQRT5 * r + (5.0 / 3.0) * r2) * jnp.exp(-SQRT5 * r)
 
 
@@ -213,13 +219,67 @@ def _gram(p: GPParams, data: GPData):
 
 
 def log_marginal_likelihood(p: GPParams, data: GPData):
-    """ln N(y | 0, K + s_n^2 I) over the unmasked observations."""
-    chol = jnp.linalg.cholesky(_gram(p, data))
-    y = jnp.where(data.mask, data.y, 0.0)
-    a = jax.scipy.linalg.cho_solve((chol, True), y)
+    """ln N(y | 0, K + s_n^2 I) over the unmasked observations.
+
+    Differentiable in every argument, with a hand-written gradient (``_lml``)."""
     n_obs = jnp.sum(data.mask)
-    return (-0.5 * jnp.dot(y, a) - jnp.sum(jnp.log(jnp.diag(chol)))
+    return (_lml(p.lengthscale, p.signal_var, p.noise_var, data.x, data.y, data.mask)
             - 0.5 * n_obs * LOG_2PI)
+
+
+def _lml_parts(ls, sf2, sn2, x, y, mask):
+    """The value of ``_lml`` and what its gradient reuses (the Gram matrix as in
+    ``_gram``, its Cholesky factor, alpha = K^-1 y)."""
+    n = x.shape[0]
+    a, r, r2 = _scaled_distance(x, x, ls)
+    e = jnp.exp(-SQRT5 * r)
+    both = mask[:, None] & mask[None, :]
+    eye = jnp.eye(n, dtype=x.dtype)
+    kf = jnp.where(both, sf2 * (1.0 + SQRT5 * r + (5.0 / 3.0) * r2) * e, 0.0)
+    chol = jnp.linalg.cholesky(jnp.where(both, kf + sn2 * eye, eye))
+    y = jnp.where(mask, y, 0.0)
+    alpha = jax.scipy.linalg.cho_solve((chol, True), y)
+    value = -0.5 * jnp.dot(y, alpha) - jnp.sum(jnp.log(jnp.diag(chol)))
+    return value, (a, r, e, both, eye, kf, chol, alpha)
+
+
+@jax.custom_vjp
+def _lml(ls, sf2, sn2, x, y, mask):
+    """-(y^T K^-1 y + ln|K|) / 2 (the log marginal likelihood less its constant)."""
+    return _lml_parts(ls, sf2, sn2, x, y, mask)[0]
+
+
+def _lml_fwd(ls, sf2, sn2, x, y, mask):
+    value, res = _lml_parts(ls, sf2, sn2, x, y, mask)
+    return value, (ls, sf2, sn2, res)
+
+
+def _lml_bwd(res, g):
+    """The classic gradient: dL = -tr(W dK) / 2 with W = K^-1 - alpha alpha^T.
+
+    Autodiff through the Cholesky factor costs about 4x the value (two triangular
+    solves per column, measured 3.8 ms at 128 points); here one explicit K^-1 and
+    O(N^2 D) elementwise work and matmuls. With the kernel's radial derivative
+    dk/dr = -G r, G = 5/3 s_f^2 (1 + sqrt5 r) exp(-sqrt5 r), and a = x / l:
+
+        dk_ij / d ln l_d = G_ij (a_id - a_jd)^2,   dk_ij / dx_id = -G_ij (a_id - a_jd) / l_d,
+
+    and with M = W o G (real rows and columns only), sum_ij M_ij (a_id - a_jd)^2 =
+    2 sum_i a_id^2 (M 1)_i - 2 sum_i a_id (M a)_id (M symmetric)."""
+    ls, sf2, sn2, (a, r, e, both, eye, kf, chol, alpha) = res
+    kinv = jax.scipy.linalg.cho_solve((chol, True), eye)
+    w = jnp.where(both, kinv - alpha[:, None] * alpha[None, :], 0.0)
+    m = w * ((5.0 / 3.0) * sf2 * (1.0 + SQRT5 * r) * e)
+    m1, ma = jnp.sum(m, axis=1), m @ a
+    d_ls = -(jnp.sum(a * a * m1[:, None], axis=0) - jnp.sum(a * ma, axis=0)) / ls
+    d_sf2 = -0.5 * jnp.sum(w * kf) / sf2
+    d_sn2 = -0.5 * jnp.sum(jnp.diagonal(w))
+    d_x = (a * m1[:, None] - ma) / ls
+    d_y = -alpha
+    return (g * d_ls, g * d_sf2, g * d_sn2, g * d_x, g * d_y, None)
+
+
+_lml.defvjp(_lml_fwd, _lml_bwd)
 
 
 def neg_log_posterior(raw, data: GPData, cfg: GPConfig):

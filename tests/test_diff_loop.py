@@ -131,7 +131,7 @@ def test_closed_loop_gradient_matches_finite_differences(problem):
     """Gradient of the tuning surrogate over 0.5 s of two friction scenarios (obstacle
     15-18 m ahead, so the APF reference swerves; low-mu patches) with respect
     to the eight controller parameters, through plant, LSTM estimator, MPC (implicit
-    QP gradient) and DYC: each component against a central difference, float64.
+    QP gradient) and DYC: each component against a finite difference, float64.
 
     The QPs are solved to 1e-8 here. At the loop's default tolerance (1e-3) some end
     unpolished, and the implicit gradient (of the exact QP solutions) then differs from
@@ -141,9 +141,12 @@ def test_closed_loop_gradient_matches_finite_differences(problem):
     j, aux, grad = problem.value_and_grad(theta)
     assert np.all(np.isfinite(grad)) and np.isfinite(j)
     assert int(np.sum(aux["qp_failures"])) == 0
+    # forward differences (9 loop runs, not 16: this is the suite's slowest test); their
+    # truncation error, h |J''| / 2 ~ 1e-5 relative, is far below the 2 % asked. The
+    # base value comes from the same compiled forward run as the shifted ones.
     h = 1e-5
-    fd = np.array([(problem.forward(theta + h * e)[0] - problem.forward(theta - h * e)[0])
-                   / (2 * h) for e in np.eye(theta.size)])
+    j0 = problem.forward(theta)[0]
+    fd = np.array([(problem.forward(theta + h * e)[0] - j0) / h for e in np.eye(theta.size)])
     scale = np.max(np.abs(fd))
     assert scale > 1e-3   # the parameters matter over this horizon
     err = np.abs(grad - fd)

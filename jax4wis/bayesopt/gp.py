@@ -257,15 +257,18 @@ def _lml_fwd(ls, sf2, sn2, x, y, mask):
 def _lml_bwd(res, g):
     """The classic gradient: dL = -tr(W dK) / 2 with W = K^-1 - alpha alpha^T.
 
-    Autodiff through the Cholesky factor costs about 4x the value (two triangular
-    solves per column, measured 3.8 ms at 128 points); here one explicit K^-1 and
-    O(N^2 D) elementwise work and matmuls. With the kernel's radial derivative
-    dk/dr = -G r, G = 5/3 s_f^2 (1 + sqrt5 r) exp(-sqrt5 r), and a = x / l:
+    Value and gradient by autodiff through the Cholesky factor cost about 3.5x the value
+    alone (3.8 against 1.1 ms at 128 points, this machine); here one explicit K^-1 and
+    O(N^2 D) elementwise work and matmuls (a fit 1.5-1.7x faster, bench/README.md). With
+    the kernel's radial derivative dk/dr = -G r, G = 5/3 s_f^2 (1 + sqrt5 r)
+    exp(-sqrt5 r), and a = x / l:
 
         dk_ij / d ln l_d = G_ij (a_id - a_jd)^2,   dk_ij / dx_id = -G_ij (a_id - a_jd) / l_d,
 
     and with M = W o G (real rows and columns only), sum_ij M_ij (a_id - a_jd)^2 =
-    2 sum_i a_id^2 (M 1)_i - 2 sum_i a_id (M a)_id (M symmetric)."""
+    2 sum_i a_id^2 (M 1)_i - 2 sum_i a_id (M a)_id (M symmetric); dividing by l_d gives
+    the derivative in l_d itself. Padded rows get no gradient. Reverse mode only (a
+    ``custom_vjp``): ``jax.jvp`` or ``jax.hessian`` of the likelihood raise."""
     ls, sf2, sn2, (a, r, e, both, eye, kf, chol, alpha) = res
     kinv = jax.scipy.linalg.cho_solve((chol, True), eye)
     w = jnp.where(both, kinv - alpha[:, None] * alpha[None, :], 0.0)

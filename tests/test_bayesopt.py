@@ -97,8 +97,8 @@ def test_gp_likelihood_gradient_matches_autodiff_and_numpy_differences():
             p = gp.GPParams(ls, sf2, sn2)
             return gp.log_marginal_likelihood(p, gp.GPData(xp, yp, data.mask))
 
-        g = jax.jit(jax.grad(ours, argnums=range(5)))(jnp.asarray(ls), jnp.asarray(sf2),
-                                             jnp.asarray(sn2), data.x, data.y)
+        g = jax.jit(jax.grad(ours, argnums=range(5)))(
+            jnp.asarray(ls), jnp.asarray(sf2), jnp.asarray(sn2), data.x, data.y)
         g_ad = jax.jit(jax.grad(jnp_lml, argnums=range(5)))(*map(jnp.asarray, args))
     g = [np.asarray(v) for v in g]
     np.testing.assert_array_equal(g[3][n:], 0.0)

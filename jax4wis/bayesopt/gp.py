@@ -211,13 +211,6 @@ def log_prior(p: GPParams, cfg: GPConfig):
     return lp
 
 
-def _gram(p: GPParams, data: GPData):
-    n = data.x.shape[0]
-    k = matern52(data.x, data.x, p.lengthscale, p.signal_var) + p.noise_var * jnp.eye(n)
-    both = data.mask[:, None] & data.mask[None, :]
-    return jnp.where(both, k, jnp.eye(n, dtype=k.dtype))
-
-
 def log_marginal_likelihood(p: GPParams, data: GPData):
     """ln N(y | 0, K + s_n^2 I) over the unmasked observations.
 
@@ -228,8 +221,9 @@ def log_marginal_likelihood(p: GPParams, data: GPData):
 
 
 def _lml_parts(ls, sf2, sn2, x, y, mask):
-    """The value of ``_lml`` and what its gradient reuses (the Gram matrix as in
-    ``_gram``, its Cholesky factor, alpha = K^-1 y)."""
+    """The value of ``_lml`` and what its gradient and ``posterior`` reuse: the Gram
+    matrix K + s_n^2 I over the real rows and columns (padded ones the identity), its
+    Cholesky factor, alpha = K^-1 y."""
     n = x.shape[0]
     a, r, r2 = _scaled_distance(x, x, ls)
     e = jnp.exp(-SQRT5 * r)
@@ -361,12 +355,10 @@ def posterior(p: GPParams, data: GPData) -> Posterior:
     acquisition's L-BFGS line search calls it inside a vmapped while loop, where a
     batched triangular solve hung XLA:CPU at 256 training points (measured: the
     129th proposal never returned)."""
-    chol = jnp.linalg.cholesky(_gram(p, data))
-    y = jnp.where(data.mask, data.y, 0.0)
-    n = chol.shape[-1]
-    chol_inv = jax.scipy.linalg.solve_triangular(chol, jnp.eye(n, dtype=chol.dtype), lower=True)
-    return Posterior(p, data.x, data.mask, chol,
-                     jax.scipy.linalg.cho_solve((chol, True), y), chol_inv)
+    _, (_, _, _, _, eye, _, chol, alpha) = _lml_parts(
+        p.lengthscale, p.signal_var, p.noise_var, data.x, data.y, data.mask)
+    chol_inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
+    return Posterior(p, data.x, data.mask, chol, alpha, chol_inv)
 
 
 def predict(post: Posterior, xq):

@@ -17,6 +17,9 @@ of them alike.
     python bench/bayesopt.py                       # writes bench/results/bayesopt.json
     python bench/bayesopt.py --seeds 3 --functions branin --peers optuna-gp
     python bench/bayesopt.py --peers --set local_steps=15 gp.n_screen=4 --out /tmp/b.json
+    # ours again on branin, the peers only on camel6; branin's stored peer rows are kept
+    python bench/bayesopt.py --functions branin camel6 --peer-functions camel6 \
+        --append --keep-peers
 """
 
 from __future__ import annotations
@@ -77,6 +80,26 @@ def rosenbrock4(p):
     return float(np.sum(100 * (x[1:] - x[:-1] ** 2) ** 2 + (1 - x[:-1]) ** 2))
 
 
+def camel6(p):
+    """Six-hump camel: six local minima, two of them global."""
+    x1, x2 = p["x1"], p["x2"]
+    return (4 - 2.1 * x1 ** 2 + x1 ** 4 / 3) * x1 ** 2 + x1 * x2 + (-4 + 4 * x2 ** 2) * x2 ** 2
+
+
+_SHEKEL_BETA = 0.1 * np.array([1, 2, 2, 4, 4, 6, 3, 7, 5, 5.0])
+_SHEKEL_C = np.array([[4, 1, 8, 6, 3, 2, 5, 8, 6, 7], [4, 1, 8, 6, 7, 9, 3, 1, 2, 3.6],
+                      [4, 1, 8, 6, 3, 2, 5, 8, 6, 7], [4, 1, 8, 6, 7, 9, 3, 1, 2, 3.6]])
+
+
+def shekel10(p):
+    """Shekel (m = 10) in 4-D: ten narrow wells, the deepest near (4, 4, 4, 4)."""
+    x = np.array([p[f"x{i}"] for i in range(4)])
+    return float(-np.sum(1.0 / (np.sum((x[:, None] - _SHEKEL_C) ** 2, axis=0) + _SHEKEL_BETA)))
+
+
+#: the first four chose the length-scale prior's width (bench/README.md); camel6 and
+#: shekel10 were added afterwards, to check that choice on functions it was not made on.
+#: f*: camel6 and shekel10 by Nelder-Mead from the known minimisers (scipy, 1e-12).
 FUNCTIONS = {
     "branin": (bo.Space((bo.Real("x1", -5.0, 10.0), bo.Real("x2", 0.0, 15.0))), branin,
                0.397887357729739),
@@ -86,6 +109,10 @@ FUNCTIONS = {
                   hartmann3, -3.86278214782076),
     "rosenbrock4": (bo.Space(tuple(bo.Real(f"x{i}", -5.0, 10.0) for i in range(4))),
                     rosenbrock4, 0.0),
+    "camel6": (bo.Space((bo.Real("x1", -3.0, 3.0), bo.Real("x2", -2.0, 2.0))), camel6,
+               -1.0316284534898774),
+    "shekel10": (bo.Space(tuple(bo.Real(f"x{i}", 0.0, 10.0) for i in range(4))), shekel10,
+                 -10.53644315348353),
 }
 
 
@@ -240,7 +267,15 @@ def main(argv=None):
     ap.add_argument("--append", action="store_true",
                     help="keep rows of other functions already in --out (run the "
                     "functions one call at a time)")
+    ap.add_argument("--keep-peers", action="store_true",
+                    help="with --append: also keep the rows of functions run now whose "
+                    "optimiser does not run on them now (e.g. a peer not in --peers, or "
+                    "the function not in --peer-functions), so that ours can be rerun "
+                    "against a peer run kept from before (the JSON's 'runs' and each "
+                    "row's 'from_run' say which run made which rows)")
     a = ap.parse_args(argv)
+    if a.keep_peers and not a.append:
+        raise SystemExit("--keep-peers needs --append")
     config = parse_overrides(a.set)
     import jax
 
@@ -297,7 +332,8 @@ def main(argv=None):
                             "best_values": [float(min(v)) for v, _ in runs[name]]})
             rows.append(row)
             _print_row(row, checkpoints)
-    machine = {"platform": platform.platform(), "cpu_count": os.cpu_count(),
+    machine = {"finished_utc": time.strftime("%Y-%m-%dT%H:%MZ", time.gmtime()),
+               "platform": platform.platform(), "cpu_count": os.cpu_count(),
                "device": jax.devices()[0].device_kind, "python": platform.python_version(),
                "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                **{k: _version(k) for k in ("jax", "numpy", "optuna", "torch", "scipy",
@@ -317,12 +353,21 @@ def main(argv=None):
     if a.append and os.path.exists(a.out):
         with open(a.out) as fh:
             old = json.load(fh)
-        kept = [r for r in old["rows"] if r["function"] not in a.functions]
+        # a row is replaced only by a new row of the same function and optimiser
+        new = {(r["function"], r["optimizer"]) for r in rows}
+        kept = [r for r in old["rows"] if r["function"] not in a.functions
+                or (a.keep_peers and (r["function"], r["optimizer"]) not in new)]
+        for r in kept:
+            r.setdefault("from_run", len(old.get("runs", [None])) - 1)
         result["rows"] = kept + rows
         result["config"]["functions"] = sorted({r["function"] for r in result["rows"]})
         result["runs"] = old.get("runs", [old["machine"] | {"total_s": old["total_s"]}])
         result["runs"].append(machine | {"functions": a.functions,
+                                         "peer_functions": peer_fns,
+                                         "overrides": a.set,
                                          "total_s": result["total_s"]})
+        for r in rows:
+            r["from_run"] = len(result["runs"]) - 1
     _results.write(result, a.out)
 
 

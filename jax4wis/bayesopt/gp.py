@@ -14,10 +14,18 @@ Hyperparameters maximise  ln p(y | theta) + ln p(theta)  with log-normal priors:
 * ``ln l_d ~ N(c + ln(D)/2, s)``: length scales grow as sqrt(D), as in the
   dimension-scaled prior of Hvarfner, Hellsten & Nardi (2024, "Vanilla Bayesian
   optimization performs great in high dimensions", BoTorch's default, which has
-  c = sqrt2, s = sqrt3). The default here, c = -0.3, s = 1.3 (median l = 0.74 sqrt(D)
-  in the unit cube), was picked on Branin and Hartmann6 at 25-50 evaluations, where
-  BoTorch's centre (l ~ 10 in 6-D) left whole dimensions unmodelled and the search
-  no better than random. A floor ``l >= lengthscale_floor`` bounds the wiggliness.
+  c = sqrt2, s = sqrt3). The default here is c = -0.3, s = 0.5 (median l = 0.74 sqrt(D)
+  in the unit cube; 95 % of the prior mass within a factor 2.7 of it). The centre was
+  picked on Branin and Hartmann6 at 25-50 evaluations, where BoTorch's (l ~ 10 in 6-D)
+  left whole dimensions unmodelled and the search no better than random. The width
+  was 1.3 until measured on 20 seeds (bench/README.md). With it, 15-30 points of
+  Hartmann3 were mostly fitted with a length scale of 4-8 for x0, an input that then
+  looks nearly irrelevant (longer where the search got stuck: 5-10 at 20-30 points,
+  against 1-7), and 6 of 20 seeds ended in a local minimum. With s = 0.5 none did, and that length scale stays at
+  0.6-3 at 15 points; with more data both fits reach about 3. The cost:
+  functions with narrow wells want short length scales; on Shekel-10 the global well
+  was found in 1 of 20 seeds against 6 with s = 1.3. A floor ``l >= lengthscale_floor``
+  bounds the wiggliness.
 * ``ln s_f^2 ~ N(0, 1)`` (standardised outputs have unit variance).
 * noise: fixed ``noise_floor`` (deterministic objectives) or ``ln s_n^2 ~ N(-4, 1)``
   bounded below by ``noise_floor`` (noisy objectives).
@@ -86,7 +94,7 @@ class GPConfig:
     noise_floor: float = 1e-6
     noise_max: float = 1.0
     noise_prior: tuple = (-4.0, 1.0)
-    lengthscale_prior: tuple = (-0.3, 1.3)
+    lengthscale_prior: tuple = (-0.3, 0.5)
     lengthscale_floor: float = 0.01
     lengthscale_max: float = 100.0
     signal_bounds: tuple = (0.05, 20.0)

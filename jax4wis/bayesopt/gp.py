@@ -18,14 +18,14 @@ Hyperparameters maximise  ln p(y | theta) + ln p(theta)  with log-normal priors:
   in the unit cube; 95 % of the prior mass within a factor 2.7 of it). The centre was
   picked on Branin and Hartmann6 at 25-50 evaluations, where BoTorch's (l ~ 10 in 6-D)
   left whole dimensions unmodelled and the search no better than random. The width
-  was 1.3 until measured on 20 seeds (bench/README.md). With it, 15-30 points of
-  Hartmann3 were mostly fitted with a length scale of 4-8 for x0, an input that then
-  looks nearly irrelevant (longer where the search got stuck: 5-10 at 20-30 points,
-  against 1-7), and 6 of 20 seeds ended in a local minimum. With s = 0.5 none did, and that length scale stays at
-  0.6-3 at 15 points; with more data both fits reach about 3. The cost:
-  functions with narrow wells want short length scales; on Shekel-10 the global well
-  was found in 1 of 20 seeds against 6 with s = 1.3. A floor ``l >= lengthscale_floor``
-  bounds the wiggliness.
+  was 1.3 until measured on 20 seeds (bench/README.md). With it, at 15 points x0's
+  length scale on Hartmann3 was mostly fitted at 4-8, so x0 looked nearly irrelevant
+  (longer where the search got stuck: 5-10 at 20-30 points, against 1-7), and 6 of 20
+  seeds ended in a local minimum. With s = 0.5 none did, and that length scale was
+  0.6-3.2 at 15 points; at 30, the seeds not stuck have it at 2.6-4.3 either way. The
+  cost: functions with narrow wells want short length scales; on Shekel-10 the global
+  well was found in 1 of 20 seeds against 6 with s = 1.3. A floor
+  ``l >= lengthscale_floor`` bounds the wiggliness.
 * ``ln s_f^2 ~ N(0, 1)`` (standardised outputs have unit variance).
 * noise: fixed ``noise_floor`` (deterministic objectives) or ``ln s_n^2 ~ N(-4, 1)``
   bounded below by ``noise_floor`` (noisy objectives).

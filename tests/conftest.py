@@ -1,15 +1,16 @@
 """Shared fixtures. Compiled functions are module-level so tests reuse them:
 one rollout shape (3 s at 100 Hz, unbatched) serves most physics tests.
 
-Compiled programs are also shared between tests on disk, through JAX's persistent
-compilation cache: most of the suite's time is XLA compiling closed loops (one takes
-30-45 s on two cores), and the same program is compiled by several tests, by both
-xdist workers and by the subprocesses some tests start. The cache is
-``.pytest_cache/jax-compilation-cache`` under the project root (empty on a fresh
-clone, so CI compiles everything at least once), or ``$JAX_COMPILATION_CACHE_DIR``
-where that is set. It is exported in the environment, so that workers and
-subprocesses use the same one. Entries are keyed by the program, JAX and XLA versions,
-flags and devices, so a stale entry is never used; delete the folder to reclaim disk.
+Compiled programs are also kept on disk, in JAX's persistent compilation cache: most
+of the suite's time is XLA compiling closed loops (one 8-scenario loop: 38-43 s on
+two cores). The cache is ``.pytest_cache/jax-compilation-cache`` under the project
+root, or ``$JAX_COMPILATION_CACHE_DIR`` where that is set; it is exported in the
+environment, so that both xdist workers and the subprocesses some tests start use the
+same one. On a fresh clone (CI) it starts empty and, measured, saves nothing
+(the suite's tests rarely compile the same program twice); it pays on reruns, e.g.
+``test_loopdata.py`` 55 -> 15 s. Entries are keyed by the program, JAX and XLA
+versions, flags and devices, so a stale entry is never used; delete the folder to
+reclaim disk (one full suite: 6 MB).
 """
 
 import os

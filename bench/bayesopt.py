@@ -357,17 +357,16 @@ def main(argv=None):
         new = {(r["function"], r["optimizer"]) for r in rows}
         kept = [r for r in old["rows"] if r["function"] not in a.functions
                 or (a.keep_peers and (r["function"], r["optimizer"]) not in new)]
-        for r in kept:
-            r.setdefault("from_run", len(old.get("runs", [None])) - 1)
+        runs = old.get("runs", [old["machine"] | {"total_s": old["total_s"]}])
+        for r in kept:  # rows without a run index were made by the file's last run
+            r.setdefault("from_run", len(runs) - 1)
+        runs.append(machine | {"functions": a.functions, "peer_functions": peer_fns,
+                               "overrides": a.set, "total_s": result["total_s"]})
+        for r in rows:
+            r["from_run"] = len(runs) - 1
         result["rows"] = kept + rows
         result["config"]["functions"] = sorted({r["function"] for r in result["rows"]})
-        result["runs"] = old.get("runs", [old["machine"] | {"total_s": old["total_s"]}])
-        result["runs"].append(machine | {"functions": a.functions,
-                                         "peer_functions": peer_fns,
-                                         "overrides": a.set,
-                                         "total_s": result["total_s"]})
-        for r in rows:
-            r["from_run"] = len(result["runs"]) - 1
+        result["runs"] = runs
     _results.write(result, a.out)
 
 

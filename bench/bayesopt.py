@@ -97,9 +97,35 @@ def shekel10(p):
     return float(-np.sum(1.0 / (np.sum((x[:, None] - _SHEKEL_C) ** 2, axis=0) + _SHEKEL_BETA)))
 
 
-#: the first four chose the length-scale prior's width (bench/README.md); camel6 and
-#: shekel10 were added afterwards, to check that choice on functions it was not made on.
-#: f*: camel6 and shekel10 by Nelder-Mead from the known minimisers (scipy, 1e-12).
+def goldstein_price(p):
+    """Goldstein-Price: values from 3 to 1e6 on [-2, 2]^2, minimum 3 at (0, -1)."""
+    x1, x2 = p["x1"], p["x2"]
+    a = 1 + (x1 + x2 + 1) ** 2 * (19 - 14 * x1 + 3 * x1 ** 2 - 14 * x2 + 6 * x1 * x2
+                                  + 3 * x2 ** 2)
+    b = 30 + (2 * x1 - 3 * x2) ** 2 * (18 - 32 * x1 + 12 * x1 ** 2 + 48 * x2
+                                       - 36 * x1 * x2 + 27 * x2 ** 2)
+    return a * b
+
+
+def styblinski_tang4(p):
+    """Styblinski-Tang in 4-D: separable, 2^4 local minima, the global one in a corner
+    region (x_i = -2.9035 on [-5, 5])."""
+    x = np.array([p[f"x{i}"] for i in range(4)])
+    return float(0.5 * np.sum(x ** 4 - 16 * x ** 2 + 5 * x))
+
+
+def _styblinski_tang_min(d):
+    """f* in closed form: x* is the smallest root of g'(x) = 4x^3 - 32x + 5."""
+    x = float(np.min(np.roots([4.0, 0.0, -32.0, 5.0]).real))
+    return 0.5 * d * (x ** 4 - 16 * x ** 2 + 5 * x)
+
+
+#: which functions chose what (bench/README.md): the first four chose the length-scale
+#: prior's centre and its scale above the median; camel6 and shekel10 were added to check
+#: that choice, after which shekel10 chose the scale below the median (camel6 was also
+#: checked under it). goldstein_price and styblinski_tang4 were added before that, and
+#: no choice was made on them. f*: camel6 and shekel10 by Nelder-Mead from the known
+#: minimisers (scipy, 1e-12); goldstein_price and styblinski_tang4 in closed form.
 FUNCTIONS = {
     "branin": (bo.Space((bo.Real("x1", -5.0, 10.0), bo.Real("x2", 0.0, 15.0))), branin,
                0.397887357729739),
@@ -113,6 +139,10 @@ FUNCTIONS = {
                -1.0316284534898774),
     "shekel10": (bo.Space(tuple(bo.Real(f"x{i}", 0.0, 10.0) for i in range(4))), shekel10,
                  -10.53644315348353),
+    "goldstein_price": (bo.Space((bo.Real("x1", -2.0, 2.0), bo.Real("x2", -2.0, 2.0))),
+                        goldstein_price, 3.0),
+    "styblinski_tang4": (bo.Space(tuple(bo.Real(f"x{i}", -5.0, 5.0) for i in range(4))),
+                         styblinski_tang4, _styblinski_tang_min(4)),
 }
 
 
@@ -219,7 +249,8 @@ def _summary(runs, f_min, checkpoints):
         r = np.array([min(v[:k]) - f_min for v, _ in runs if len(v) >= k])
         if r.size:
             q1, med, q3 = np.percentile(r, [25, 50, 75])
-            out[str(k)] = {"median": float(med), "q25": float(q1), "q75": float(q3)}
+            out[str(k)] = {"median": float(med), "q25": float(q1), "q75": float(q3),
+                           "per_seed": r.tolist()}
     t = np.concatenate([np.asarray(ts, float) for _, ts in runs])
     out["s_per_iter_median"] = float(np.median(t)) if t.size else None
     out["s_per_iter_mean"] = float(np.mean(t)) if t.size else None
@@ -284,7 +315,8 @@ def main(argv=None):
     load0 = os.getloadavg()
     t_start = time.perf_counter()
     rows = []
-    peer_fns = a.peer_functions if a.peer_functions is not None else a.functions
+    peer_fns = ((a.peer_functions if a.peer_functions is not None else a.functions)
+                if a.peers else [])
     for fname in a.functions:
         space, f, f_min = FUNCTIONS[fname]
         # warm-up on another seed: compiles every padding bucket the runs will use
@@ -340,11 +372,10 @@ def main(argv=None):
                                             "scikit-optimize", "scikit-learn",
                                             "bayesian-optimization")}}
     result = {"benchmark": "bayesopt", "machine": machine,
-              "config": {"functions": a.functions, "peer_functions": peer_fns,
+              "config": {"functions": a.functions, "peers": a.peers, "peer_functions": peer_fns,
                          "seeds": seeds, "budget": a.budget, "n_initial": a.n_initial,
                          "checkpoints": checkpoints,
-                         "jax4wis_config": ("BOConfig() defaults" if not a.set else
-                                            dataclasses.asdict(config)),
+                         "jax4wis_config": dataclasses.asdict(config),
                          "jax4wis_overrides": a.set,
                          "optuna": "GPSampler(deterministic_objective=True)",
                          "skopt": "gp_minimize(acq_func='EI')",
@@ -360,8 +391,10 @@ def main(argv=None):
         runs = old.get("runs", [old["machine"] | {"total_s": old["total_s"]}])
         for r in kept:  # rows without a run index were made by the file's last run
             r.setdefault("from_run", len(runs) - 1)
-        runs.append(machine | {"functions": a.functions, "peer_functions": peer_fns,
-                               "overrides": a.set, "total_s": result["total_s"]})
+        runs.append(machine | {"functions": a.functions, "peers": a.peers,
+                               "peer_functions": peer_fns,
+                               "overrides": a.set, "jax4wis_config": dataclasses.asdict(config),
+                               "total_s": result["total_s"]})
         for r in rows:
             r["from_run"] = len(runs) - 1
         result["rows"] = kept + rows

@@ -120,6 +120,36 @@ def test_gp_likelihood_gradient_matches_autodiff_and_numpy_differences():
                                    atol=1e-6 * np.max(np.abs(fd)))
 
 
+def test_log_prior_is_the_normal_or_split_normal_log_density():
+    """gp.log_prior against SciPy's log densities, up to the constant it drops: ln l_d
+    normal around offset + ln(D)/2, or split normal (one scale below the median, one
+    above), ln s_f^2 ~ N(0, 1), and (noisy objectives) ln s_n^2 ~ N(loc, scale)."""
+    def ref(p, offset, short, long_, noise):
+        z = np.log(p.lengthscale) - (offset + 0.5 * math.log(p.lengthscale.size))
+        # split normal: density 2 / (sqrt(2 pi) (short + long)) exp(-z^2 / (2 s^2))
+        lp = np.sum(stats.norm.logpdf(z / np.where(z < 0, short, long_)))
+        lp += stats.norm.logpdf(np.log(p.signal_var))
+        if noise is not None:
+            lp += stats.norm.logpdf((np.log(p.noise_var) - noise[0]) / noise[1])
+        return lp
+
+    with jax.enable_x64(True):
+        ps = [gp.GPParams(jnp.array(ls), jnp.asarray(sf2), jnp.asarray(sn2))
+              for ls, sf2, sn2 in [([0.05, 0.9, 3.0], 0.7, 1e-3), ([0.4, 2.5, 0.02], 2.0, 0.1)]]
+        for lp_cfg, det in [((-0.3, 0.5), True), ((-0.3, 2.0, 0.5), True),
+                            ((0.2, 0.4, 1.5), False)]:
+            cfg = gp.GPConfig(lengthscale_prior=lp_cfg, deterministic=det)
+            offset, short, long_ = lp_cfg[0], lp_cfg[1], lp_cfg[-1]
+            noise = None if det else cfg.noise_prior
+            got = [float(gp.log_prior(p, cfg)) for p in ps]
+            want = [ref(p, offset, short, long_, noise) for p in ps]
+            # the dropped constant is the same for every point: compare differences
+            assert got[0] - got[1] == pytest.approx(want[0] - want[1], rel=1e-12), lp_cfg
+        # a two-entry prior is the three-entry one with equal scales
+        assert float(gp.log_prior(ps[0], gp.GPConfig(lengthscale_prior=(-0.3, 0.7)))) == \
+            float(gp.log_prior(ps[0], gp.GPConfig(lengthscale_prior=(-0.3, 0.7, 0.7))))
+
+
 def test_gp_fit_finite_with_duplicate_points_and_improves_objective():
     rng = np.random.default_rng(1)
     x = rng.uniform(size=(10, 2))
@@ -228,6 +258,8 @@ def test_ei_and_log_ei_match_scipy_and_log_ei_stays_finite():
     lambda: bo.BOConfig(n_initial=0),
     lambda: gp.GPConfig(n_restarts_small=0),
     lambda: gp.GPConfig(n_restarts=19),
+    lambda: gp.GPConfig(lengthscale_prior=(0.0,)),
+    lambda: gp.GPConfig(lengthscale_prior=(0.0, 1.0, 0.0)),
 ])
 def test_bad_definitions_refused(make):
     with pytest.raises(ValueError):

@@ -9,22 +9,23 @@ Model on the unit cube (inputs ``u`` in [0, 1]^D) with standardised outputs ``y`
 Symbols: ``l`` (D,) [unit-cube] length scales (ARD), ``s_f^2`` [-] signal variance,
 ``s_n^2`` [-] noise variance (both in standardised-y units).
 
-Hyperparameters maximise  ln p(y | theta) + ln p(theta)  with log-normal priors:
+Hyperparameters maximise  ln p(y | theta) + ln p(theta), with priors on their logs:
 
-* ``ln l_d ~ N(c + ln(D)/2, s)``: length scales grow as sqrt(D), as in the
+* ``ln l_d`` split normal around ``c + ln(D)/2``, scale ``s_short`` below that
+  median and ``s_long`` above: length scales grow as sqrt(D), as in the
   dimension-scaled prior of Hvarfner, Hellsten & Nardi (2024, "Vanilla Bayesian
-  optimization performs great in high dimensions", BoTorch's default, which has
-  c = sqrt2, s = sqrt3). The default here is c = -0.3, s = 0.5 (median l = 0.74 sqrt(D)
-  in the unit cube; 95 % of the prior mass within a factor 2.7 of it). The centre was
-  picked on Branin and Hartmann6 at 25-50 evaluations, where BoTorch's (l ~ 10 in 6-D)
-  left whole dimensions unmodelled and the search no better than random. The width
-  was 1.3 until measured on 20 seeds (bench/README.md). With it, at 15 points x0's
-  length scale on Hartmann3 was mostly fitted at 4-8, so x0 looked nearly irrelevant
-  (longer where the search got stuck: 5-10 at 20-30 points, against 1-7), and 6 of 20
-  seeds ended in a local minimum. With s = 0.5 none did, and that length scale was
-  0.6-3.2 at 15 points; at 30, the seeds not stuck have it at 2.6-4.3 either way. The
-  cost: functions with narrow wells want short length scales; on Shekel-10 the global
-  well was found in 1 of 20 seeds against 6 with s = 1.3. A floor
+  optimization performs great in high dimensions", BoTorch's default: normal, c =
+  sqrt2, s = sqrt3). The default is c = -0.3 (median l = 0.74 sqrt(D) in the unit
+  cube), s_short = 2.0, s_long = 0.5. The centre was picked on Branin and Hartmann6 at
+  25-50 evaluations, where BoTorch's (l ~ 10 in 6-D) left whole dimensions unmodelled
+  and the search no better than random. The two scales come from two failures on
+  opposite sides of it (bench/README.md, 20 seeds). Long: with a symmetric s = 1.3, at
+  15 points Hartmann3's x0 length scale was mostly fitted at 4-8 on a cube 1 wide, so
+  x0 looked nearly irrelevant (5-10 where the search got stuck), and 6 of 20 seeds
+  ended in a local minimum; with s = 0.5 none did (x0's length scale 0.6-3.2 at 15
+  points), nor with the default, which has that scale above the median. Short:
+  Shekel-10's wells are about 0.03 of the cube wide; with s = 0.5 on both sides the
+  global well was found in 1 of 20 seeds, with 2.0 below the median in 5. A floor
   ``l >= lengthscale_floor`` bounds the wiggliness.
 * ``ln s_f^2 ~ N(0, 1)`` (standardised outputs have unit variance).
 * noise: fixed ``noise_floor`` (deterministic objectives) or ``ln s_n^2 ~ N(-4, 1)``
@@ -69,7 +70,9 @@ class GPConfig:
       noise_floor: [-] smallest noise variance (standardised y); the jitter.
       noise_max: [-] largest noise variance for noisy objectives.
       noise_prior: (loc, scale) of ln s_n^2 (noisy objectives only).
-      lengthscale_prior: (offset, scale): ln l_d ~ N(offset + ln(D)/2, scale).
+      lengthscale_prior: (offset, scale): ln l_d ~ N(offset + ln(D)/2, scale); or
+        (offset, scale_short, scale_long): a split normal with that median and the
+        first scale below it (short length scales), the second above.
       lengthscale_floor: [unit cube] smallest length scale.
       lengthscale_max: [unit cube] largest length scale (a dimension that matters
         nothing ends up here).
@@ -94,7 +97,7 @@ class GPConfig:
     noise_floor: float = 1e-6
     noise_max: float = 1.0
     noise_prior: tuple = (-4.0, 1.0)
-    lengthscale_prior: tuple = (-0.3, 0.5)
+    lengthscale_prior: tuple = (-0.3, 2.0, 0.5)
     lengthscale_floor: float = 0.01
     lengthscale_max: float = 100.0
     signal_bounds: tuple = (0.05, 20.0)
@@ -109,6 +112,10 @@ class GPConfig:
     def __post_init__(self):
         if not 0 < self.noise_floor < self.noise_max:
             raise ValueError("need 0 < noise_floor < noise_max")
+        lp = self.lengthscale_prior
+        if len(lp) not in (2, 3) or not all(s > 0 for s in lp[1:]):
+            raise ValueError("lengthscale_prior is (offset, scale) or (offset, "
+                             f"scale_short, scale_long), scales > 0; got {lp!r}")
         if not 0 < self.lengthscale_floor < self.lengthscale_max:
             raise ValueError("need 0 < lengthscale_floor < lengthscale_max")
         if not 0 < self.signal_bounds[0] < self.signal_bounds[1]:
@@ -208,10 +215,13 @@ def prior_centre(dim: int, cfg: GPConfig):
 
 
 def log_prior(p: GPParams, cfg: GPConfig):
-    """Sum of log-normal log densities (in the log variables, constants dropped)."""
+    """Sum of the priors' log densities in the log variables (constants dropped): split
+    normal (or normal) for the length scales, normal for the others."""
     dim = p.lengthscale.shape[0]
-    mu, sd = cfg.lengthscale_prior[0] + 0.5 * math.log(dim), cfg.lengthscale_prior[1]
-    lp = -0.5 * jnp.sum(((jnp.log(p.lengthscale) - mu) / sd) ** 2)
+    mu = cfg.lengthscale_prior[0] + 0.5 * math.log(dim)
+    short, long_ = cfg.lengthscale_prior[1], cfg.lengthscale_prior[-1]
+    z = jnp.log(p.lengthscale) - mu
+    lp = -0.5 * jnp.sum((z / jnp.where(z < 0, short, long_)) ** 2)
     lp = lp - 0.5 * jnp.log(p.signal_var) ** 2
     if not cfg.deterministic:
         loc, sc = cfg.noise_prior

@@ -371,11 +371,12 @@ def main(argv=None):
                **{k: _version(k) for k in ("jax", "numpy", "optuna", "torch", "scipy",
                                             "scikit-optimize", "scikit-learn",
                                             "bayesian-optimization")}}
+    config_dict = dataclasses.asdict(config)
     result = {"benchmark": "bayesopt", "machine": machine,
               "config": {"functions": a.functions, "peers": a.peers, "peer_functions": peer_fns,
                          "seeds": seeds, "budget": a.budget, "n_initial": a.n_initial,
                          "checkpoints": checkpoints,
-                         "jax4wis_config": dataclasses.asdict(config),
+                         "jax4wis_config": config_dict,
                          "jax4wis_overrides": a.set,
                          "optuna": "GPSampler(deterministic_objective=True)",
                          "skopt": "gp_minimize(acq_func='EI')",
@@ -393,7 +394,7 @@ def main(argv=None):
             r.setdefault("from_run", len(runs) - 1)
         runs.append(machine | {"functions": a.functions, "peers": a.peers,
                                "peer_functions": peer_fns,
-                               "overrides": a.set, "jax4wis_config": dataclasses.asdict(config),
+                               "overrides": a.set, "jax4wis_config": config_dict,
                                "total_s": result["total_s"]})
         for r in rows:
             r["from_run"] = len(runs) - 1

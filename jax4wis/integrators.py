@@ -2,6 +2,7 @@
 into ``step(x, *args) -> x(t + dt)`` on any pytree state (cf. trajax.integrators)."""
 
 import jax
+import jax.numpy as jnp
 
 
 def _axpy(a, dx, x):
@@ -15,13 +16,38 @@ def euler(f, dt):
     return step
 
 
-def rk4(f, dt):
-    """Classical fourth-order Runge-Kutta step with the arguments held over the step."""
+def rk4(f, dt, unroll: bool = False):
+    """Classical fourth-order Runge-Kutta step with the arguments held over the step.
+
+    By default the four stages are one loop (``lax.fori_loop``) over a single call of
+    ``f``, as diffrax's Runge-Kutta solvers scan over their stages: ``f`` then appears
+    once in the compiled program instead of four times. For the truth plant that cuts
+    one control step's program from 302k to 107k characters of StableHLO and its XLA
+    compile from 4.0 s to 0.9 s, and a closed loop's from 12 s to 7 s, at the same run
+    time (measured on 2 CPU cores). ``unroll=True`` writes the four calls out; the two
+    differ by rounding only (the stage sums are accumulated in another order).
+    """
+    if unroll:
+        def step(x, *args):
+            k1 = f(x, *args)
+            k2 = f(_axpy(0.5 * dt, k1, x), *args)
+            k3 = f(_axpy(0.5 * dt, k2, x), *args)
+            k4 = f(_axpy(dt, k3, x), *args)
+            return jax.tree.map(
+                lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * (b + c) + d),
+                x, k1, k2, k3, k4)
+        return step
+
     def step(x, *args):
-        k1 = f(x, *args)
-        k2 = f(_axpy(0.5 * dt, k1, x), *args)
-        k3 = f(_axpy(0.5 * dt, k2, x), *args)
-        k4 = f(_axpy(dt, k3, x), *args)
-        return jax.tree.map(
-            lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * (b + c) + d), x, k1, k2, k3, k4)
+        nxt = jnp.array([0.5, 0.5, 1.0, 0.0]) * dt          # next stage's offset along k
+        weight = jnp.array([1.0, 2.0, 2.0, 1.0]) * (dt / 6.0)
+
+        def stage(i, c):
+            xi, acc = c
+            k = f(xi, *args)
+            acc = jax.tree.map(lambda s, d: s + weight[i].astype(d.dtype) * d, acc, k)
+            return jax.tree.map(lambda x0, d: x0 + nxt[i].astype(d.dtype) * d, x, k), acc
+
+        _, acc = jax.lax.fori_loop(0, 4, stage, (x, jax.tree.map(jnp.zeros_like, x)))
+        return jax.tree.map(lambda x0, d: x0 + d, x, acc)
     return step

@@ -229,12 +229,10 @@ def _polish(Pw, qw, rows, x, z, y, tol, rounds=2, rho_p=1e4, delta=1e-7, n_refin
     A, sw = rows.A, rows.soft
     lo_f = jnp.where(jnp.isfinite(rows.l), rows.l, -1e30)
     hi_f = jnp.where(jnp.isfinite(rows.u), rows.u, 1e30)
-    yh = y[:m]
-    xp = x
-    ax = z[:m]
-    sx = None if sw is None else z[m:]
-    acc, x_acc, y_acc = jnp.asarray(False), x, y
-    for _ in range(rounds):
+    sx0 = jnp.zeros(0, qw.dtype) if sw is None else z[m:]
+
+    def round_(_, c):
+        yh, ax, xp, sx, acc, x_acc, y_acc = c
         upper = yh + (ax - hi_f) > 0
         lower = (yh + (ax - lo_f) < 0) & ~upper
         act = (lower | upper).astype(qw.dtype)
@@ -265,7 +263,12 @@ def _polish(Pw, qw, rows, x, z, y, tol, rounds=2, rho_p=1e4, delta=1e-7, n_refin
         # the first consistent round is kept (a later one may cycle away from it)
         x_acc = jnp.where(acc, x_acc, xp)
         y_acc = jnp.where(acc, y_acc, y_new)
-        acc = acc | ok
+        return yh, ax, xp, sx, acc | ok, x_acc, y_acc
+
+    # the rounds are a loop, not unrolled: the round (an inverse and the refinement
+    # steps) then appears once in the compiled program, which halves the QP's compile
+    init = (y[:m], z[:m], x, sx0, jnp.asarray(False), x, y)
+    _, _, _, _, acc, x_acc, y_acc = jax.lax.fori_loop(0, rounds, round_, init)
     return x_acc, y_acc, acc
 
 

@@ -112,12 +112,14 @@ def test_free_body_conserves_energy():
         assert np.max(np.abs(e - e0)) / e0 < 1e-9
 
 
-def test_rk4_order_on_harmonic_oscillator():
+@pytest.mark.parametrize("unroll", [False, True])
+def test_rk4_order_on_harmonic_oscillator(unroll):
+    """Both forms of the step (stage loop, default; stages written out) are fourth order."""
     f = lambda x, w: jnp.stack([x[1], -w * w * x[0]])  # noqa: E731
     errs = []
     with jax.enable_x64(True):
         for n in (20, 40, 80, 160):
-            step = integrators.rk4(f, 1.0 / n)
+            step = integrators.rk4(f, 1.0 / n, unroll=unroll)
             x = jax.lax.fori_loop(0, n, lambda _, x: step(x, 2.0), jnp.array([1.0, 0.0]))
             errs.append(abs(float(x[0]) - np.cos(2.0)))
     slopes = -np.diff(np.log2(errs))

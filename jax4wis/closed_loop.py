@@ -214,7 +214,8 @@ def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig, lstm_est=None) 
     z = jnp.zeros((), s0.vx.dtype)
     warm = qp.QPResult(z=jnp.zeros(cfg.mpc.n_z, s0.vx.dtype),
                        dual=jnp.zeros(cfg.mpc.n_rows, s0.vx.dtype),
-                       status=jnp.asarray(qp.SOLVED), iterations=jnp.asarray(0),
+                       status=jnp.asarray(qp.SOLVED, jnp.int32),
+                       iterations=jnp.asarray(0, jnp.int32),
                        unconstrained=jnp.asarray(True))
     est_ekf, est_lstm = (), ()
     if cfg.estimator == "ekf":
@@ -227,10 +228,31 @@ def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig, lstm_est=None) 
     elif cfg.estimator == "lstm":
         from jax4wis import lstm
         est_lstm = lstm.init_carry(lstm_est)
-    return Carry(plant=s0, u_prev=jnp.zeros(4, s0.vx.dtype), warm=warm, r_t=z, integ=z,
-                 beta_hat=z, torque_prev=jnp.zeros(4, s0.vx.dtype),
-                 k=jnp.zeros((), jnp.int32), ekf=est_ekf, lstm=est_lstm,
-                 off_road=jnp.zeros((), bool))
+    c = Carry(plant=s0, u_prev=jnp.zeros(4, s0.vx.dtype), warm=warm, r_t=z, integ=z,
+              beta_hat=z, torque_prev=jnp.zeros(4, s0.vx.dtype),
+              k=jnp.zeros((), jnp.int32), ekf=est_ekf, lstm=est_lstm,
+              off_road=jnp.zeros((), bool))
+    return _on_scenario_axes(c, scen.speed)
+
+
+def _on_scenario_axes(tree, ref):
+    """``tree`` with ``0 * ref`` (``ref`` a scenario value) added to every leaf.
+
+    Under ``jax.vmap`` over scenarios every leaf of the initial carry is then batched,
+    as one control step makes it anyway. ``lax.scan``'s batching rule otherwise finds
+    which carry leaves are batched by a fixpoint, re-batching the whole step once more
+    for the leaves that start unbatched (a zeros constant is unbatched; ``0 * ref`` is
+    not): measured, that halves the equations batched when tracing a vmapped loop
+    (11k -> 5k) and the time to trace it (4.9 -> 2.7 s). Values are unchanged; a
+    non-finite ``ref`` (the speed) makes the plant's start non-finite in any case.
+    """
+    zero = 0 * ref
+
+    def on(v):
+        if v.dtype == jnp.bool_:
+            return v | (zero != 0)
+        return v + zero.astype(v.dtype)
+    return jax.tree.map(on, tree)
 
 
 def sideslip_step(params: VehicleParams, beta, vx, r, delta, fx, fy, dt):

@@ -48,6 +48,8 @@ def rk4(f, dt, unroll: bool = False):
             acc = jax.tree.map(lambda s, d: s + weight[i].astype(d.dtype) * d, acc, k)
             return jax.tree.map(lambda x0, d: x0 + nxt[i].astype(d.dtype) * d, x, k), acc
 
-        _, acc = jax.lax.fori_loop(0, 4, stage, (x, jax.tree.map(jnp.zeros_like, x)))
+        # the sum starts as 0 * x, not zeros_like(x): batched (vmap) and differentiated
+        # as x is, so the loop's batching and JVP rules settle in one pass over f
+        _, acc = jax.lax.fori_loop(0, 4, stage, (x, jax.tree.map(lambda v: 0 * v, x)))
         return jax.tree.map(lambda x0, d: x0 + d, x, acc)
     return step

@@ -266,8 +266,10 @@ def _polish(Pw, qw, rows, x, z, y, tol, rounds=2, rho_p=1e4, delta=1e-7, n_refin
         return yh, ax, xp, sx, acc | ok, x_acc, y_acc
 
     # the rounds are a loop, not unrolled: the round (an inverse and the refinement
-    # steps) then appears once in the compiled program, which halves the QP's compile
-    init = (y[:m], z[:m], x, sx0, jnp.asarray(False), x, y)
+    # steps) then appears once in the compiled program. The flag starts False but made
+    # from x, so that under vmap it is batched from the start (the loop's batching rule
+    # then settles in one pass over the round instead of two)
+    init = (y[:m], z[:m], x, sx0, (x[0] != x[0]) & False, x, y)
     _, _, _, _, acc, x_acc, y_acc = jax.lax.fori_loop(0, rounds, round_, init)
     return x_acc, y_acc, acc
 

@@ -18,39 +18,44 @@ def _batch(seeds):
     return b.replace(noise_seed=jnp.asarray(seeds, jnp.int32))
 
 
-def _run(estimator, noise_case, seeds):
-    cfg = closed_loop.LoopConfig(controller="4wis", estimator=estimator, noise_case=noise_case)
-    f = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(P, mpc.TUNED, sc, N, cfg)[1]))
-    return jax.tree.map(np.asarray, f(_batch(seeds)))
-
-
 @pytest.fixture(scope="module")
-def ekf_noisy():
-    return _run("ekf", 1, [0, 0, 1])
+def ekf_runs():
+    """The loop with Table V case-1 noise on four copies of the paper scene, at noise
+    gain 0 (no noise: ``Scenario.noise_gain``) with seed 0, then gain 1 with seeds 0, 0
+    and 1; beside the loop, ekf.step on the readings of the loop's own states (actual
+    steer and torque as inputs). One compiled, vmapped scan serves the clean and the
+    noisy tests."""
+    cfg = closed_loop.LoopConfig(controller="4wis", estimator="ekf", noise_case=1)
 
+    def run(scen):
+        def body(carry, _):
+            c, st = carry
+            s = c.plant
+            z4 = jnp.zeros(4)
+            y = ekf.measurement_vector(sensors.measure(
+                s, vehicle.outputs(P, scen.road, s, vehicle.Command(z4, z4))))
+            st = ekf.step(P, cfg.ekf, st, y, jnp.concatenate([s.delta, s.torque]), 0.01)
+            c, log = closed_loop.step(P, mpc.TUNED, scen, c, cfg)
+            fx, fy = ekf.forces(st)
+            return (c, st), (log, fx, fy, jnp.arctan2(st.x[1], jnp.maximum(st.x[0], 1.0)))
 
-@pytest.fixture(scope="module")
-def ekf_clean():
-    """A noise-free loop run, and beside it ekf.step on the readings of the loop's own
-    states (actual steer and torque as inputs), in one compiled scan."""
-    cfg = closed_loop.LoopConfig(controller="4wis", estimator="ekf")
-    scen = closed_loop.paper_scenario(mu_low=0.2)
-
-    def body(carry, _):
-        c, st = carry
-        s = c.plant
-        z4 = jnp.zeros(4)
-        y = ekf.measurement_vector(sensors.measure(
-            s, vehicle.outputs(P, scen.road, s, vehicle.Command(z4, z4))))
-        st = ekf.step(P, cfg.ekf, st, y, jnp.concatenate([s.delta, s.torque]), 0.01)
-        c, log = closed_loop.step(P, mpc.TUNED, scen, c, cfg)
-        fx, fy = ekf.forces(st)
-        return (c, st), (log, fx, fy, jnp.arctan2(st.x[1], jnp.maximum(st.x[0], 1.0)))
-
-    def run():
         c0 = closed_loop.init(P, scen, cfg)
         return jax.lax.scan(body, (c0, c0.ekf), None, length=N)[1]
-    return jax.tree.map(np.asarray, jax.jit(run)())
+
+    batch = _batch([0, 0, 0, 1]).replace(noise_gain=jnp.asarray([0.0, 1.0, 1.0, 1.0]))
+    return jax.tree.map(np.asarray, jax.jit(jax.vmap(run))(batch))
+
+
+@pytest.fixture(scope="module")
+def ekf_noisy(ekf_runs):
+    """Logs of the three noisy runs (seeds 0, 0, 1)."""
+    return jax.tree.map(lambda v: v[1:], ekf_runs[0])
+
+
+@pytest.fixture(scope="module")
+def ekf_clean(ekf_runs):
+    """(log, fx, fy, beta) of the noise-free run and the side-by-side filter."""
+    return jax.tree.map(lambda v: v[0], ekf_runs)
 
 
 def test_ekf_in_the_loop_is_the_filter_on_the_loop_measurements(ekf_clean):

@@ -2,15 +2,15 @@
 one rollout shape (3 s at 100 Hz, unbatched) serves most physics tests.
 
 Compiled programs are also kept on disk, in JAX's persistent compilation cache: most
-of the suite's time is XLA compiling closed loops (one 8-scenario loop: 38-43 s on
-two cores). The cache is ``.pytest_cache/jax-compilation-cache`` under the project
-root, or ``$JAX_COMPILATION_CACHE_DIR`` where that is set; it is exported in the
-environment, so that both xdist workers and the subprocesses some tests start use the
-same one. On a fresh clone (CI) it starts empty and, measured, saves nothing
-(the suite's tests rarely compile the same program twice); it pays on reruns, e.g.
-``test_loopdata.py`` 55 -> 15 s. Entries are keyed by the program, JAX and XLA
-versions, flags and devices, so a stale entry is never used; delete the folder to
-reclaim disk (one full suite: 6 MB).
+of the suite's time is tracing and XLA compiling closed loops (one vmapped 8-scenario
+loop: 11-15 s on two cores, measured 2026-12-17). The cache is
+``.pytest_cache/jax-compilation-cache`` under the project root, or
+``$JAX_COMPILATION_CACHE_DIR`` where that is set; it is exported in the environment, so
+that both xdist workers and the subprocesses some tests start use the same one. On a
+fresh clone (CI) it starts empty and, measured, saves nothing (the suite's tests rarely
+compile the same program twice); it pays on reruns, e.g. ``test_loopdata.py`` 55 -> 15
+s. Entries are keyed by the program, JAX and XLA versions, flags and devices, so a stale
+entry is never used; delete the folder to reclaim disk (one full suite: 6 MB).
 """
 
 import os

@@ -510,7 +510,6 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
     stopped = None
 
     def validate(epoch, batch_next):
-        nonlocal pos
         se, se_n, count = _squared_errors(params, norm, net, data_dir, val_sc)
         val_loss = float(se_n.sum() / (count * net.n_out))
         val_rmse = float(np.sqrt(se.sum() / (count * net.n_out)))

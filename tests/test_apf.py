@@ -1,7 +1,6 @@
 """APF reference path (eq. 2-12)."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jax4wis import apf, units

@@ -7,7 +7,7 @@ import pytest
 from conftest import N_STEPS, hold, simulate
 
 from jax4wis import integrators, manoeuvres, rollout, units, vehicle
-from jax4wis.params import PlantConfig, RoadParams, VehicleParams
+from jax4wis.params import RoadParams, VehicleParams
 
 V80 = units.kmh(80.0)
 

@@ -13,6 +13,7 @@ best of ``--repeats`` calls after ``block_until_ready``.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import time
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import _results  # noqa: E402  (bench/ is on sys.path when run as a script)
-from jax4wis import rollout, units, vehicle
+from jax4wis import integrators, rollout, units, vehicle
 from jax4wis.params import PlantConfig, RoadParams, VehicleParams
 from jax4wis.testing import numpy_plant
 
@@ -88,8 +89,13 @@ def main(argv=None):
     ap.add_argument("--numpy-seconds", type=float, default=0.05,
                     help="simulated seconds for the (slow) NumPy runs (default 0.05)")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--rk4-unroll", action="store_true",
+                    help="time the RK4 step with its four stages written out "
+                         "(integrators.rk4(unroll=True)) instead of the default stage loop")
     ap.add_argument("--out", default=os.path.join(_results.RESULTS, "plant.json"))
     a = ap.parse_args(argv)
+    if a.rk4_unroll:
+        rollout.rk4 = functools.partial(integrators.rk4, unroll=True)
     params = VehicleParams()
     road = RoadParams.patch(0.85, 0.2, 40.0, 120.0)
     cfg = PlantConfig()
@@ -122,6 +128,7 @@ def main(argv=None):
         "config": {"dtype": "float32", "dt_s": cfg.dt, "n_sub": cfg.n_sub,
                    "jax_plant_steps": n_ctrl * cfg.n_sub, "numpy_plant_steps": n_np * cfg.n_sub,
                    "repeats": a.repeats, "road": "mu 0.85 with a 0.2 patch 40-120 m",
+                   "rk4": "stages written out" if a.rk4_unroll else "stage loop",
                    "batches": a.batches},
         "rows": rows,
     }

@@ -114,6 +114,14 @@ def styblinski_tang4(p):
     return float(0.5 * np.sum(x ** 4 - 16 * x ** 2 + 5 * x))
 
 
+def levy5(p):
+    """Levy in 5-D on [-10, 10]^5: a rugged sine-modulated bowl, minimum 0 at x_i = 1."""
+    w = 1 + (np.array([p[f"x{i}"] for i in range(5)]) - 1) / 4
+    return float(np.sin(np.pi * w[0]) ** 2
+                 + np.sum((w[:-1] - 1) ** 2 * (1 + 10 * np.sin(np.pi * w[:-1] + 1) ** 2))
+                 + (w[-1] - 1) ** 2 * (1 + np.sin(2 * np.pi * w[-1]) ** 2))
+
+
 def _styblinski_tang_min(d):
     """f* in closed form: x* is the smallest root of g'(x) = 4x^3 - 32x + 5."""
     x = float(np.min(np.roots([4.0, 0.0, -32.0, 5.0]).real))
@@ -124,8 +132,10 @@ def _styblinski_tang_min(d):
 #: prior's centre and its scale above the median; camel6 and shekel10 were added to check
 #: that choice, after which shekel10 chose the scale below the median (camel6 was also
 #: checked under it). goldstein_price and styblinski_tang4 were added before that, and
-#: no choice was made on them. f*: camel6 and shekel10 by Nelder-Mead from the known
-#: minimisers (scipy, 1e-12); goldstein_price and styblinski_tang4 in closed form.
+#: no choice was made on them. The start selection (BOConfig.start_selection, roulette
+#: against top) was chosen on those eight; levy5 was added to check that choice, with
+#: ours only, before Optuna ran on it. f*: camel6 and shekel10 by Nelder-Mead from the
+#: known minimisers (scipy, 1e-12); the others in closed form.
 FUNCTIONS = {
     "branin": (bo.Space((bo.Real("x1", -5.0, 10.0), bo.Real("x2", 0.0, 15.0))), branin,
                0.397887357729739),
@@ -143,6 +153,7 @@ FUNCTIONS = {
                         goldstein_price, 3.0),
     "styblinski_tang4": (bo.Space(tuple(bo.Real(f"x{i}", -5.0, 5.0) for i in range(4))),
                          styblinski_tang4, _styblinski_tang_min(4)),
+    "levy5": (bo.Space(tuple(bo.Real(f"x{i}", -10.0, 10.0) for i in range(5))), levy5, 0.0),
 }
 
 

@@ -12,6 +12,7 @@ from scipy import stats
 
 from jax4wis import bayesopt as bo
 from jax4wis.bayesopt import acquisition, gp, qmc
+from jax4wis.bayesopt import propose as propose_mod
 from jax4wis.bayesopt.propose import snap
 
 # float64 GP algebra against float64 NumPy: agreement to ~1e-12 is typical; the
@@ -237,6 +238,29 @@ def test_ei_and_log_ei_match_scipy_and_log_ei_stays_finite():
     # asymptotically ln h(z) = -z^2/2 - ln(z^2) - ln sqrt(2 pi) + O(z^-2): d/dz -> -z - 2/z
     zf = np.asarray(z_far)
     np.testing.assert_allclose(g_far, -zf - 2 / zf, rtol=1e-5)
+
+
+def test_roulette_starts_are_the_best_then_draws_in_proportion_to_ei():
+    # sequential draws without replacement, p proportional to EI: P(i, then j) =
+    # p_i p_j / (1 - p_i) over the candidates other than the best (a NaN score, -inf
+    # here, has EI 0 and is never drawn while others are left)
+    ei = np.array([0.5, 4.0, 1.0, 2.0, 0.0, 1.5, 0.25])
+    with np.errstate(divide="ignore"):
+        log_ei = np.log(ei)
+    keys = jax.random.split(jax.random.key(0), 40_000)
+    with jax.enable_x64(True):
+        idx = np.asarray(jax.vmap(lambda k: propose_mod.start_indices(
+            k, jnp.asarray(log_ei), 3))(keys))
+        top = np.asarray(propose_mod.start_indices(keys[0], jnp.asarray(log_ei), 3, "top"))
+    np.testing.assert_array_equal(top, [1, 3, 5])
+    assert np.all(idx[:, 0] == 1)
+    assert np.all(idx[:, 1] != idx[:, 2]) and not np.any(np.isin(idx[:, 1:], [1, 4]))
+    p = np.where(np.arange(7) == 1, 0.0, ei) / (ei.sum() - ei[1])
+    pairs = [(i, j) for i in range(7) for j in range(7) if i != j and p[i] * p[j] > 0]
+    expected = np.array([p[i] * p[j] / (1 - p[i]) for i, j in pairs]) * len(keys)
+    counts = np.array([np.sum((idx[:, 1] == i) & (idx[:, 2] == j)) for i, j in pairs])
+    assert counts.sum() == len(keys)
+    assert stats.chisquare(counts, expected).pvalue > 1e-3
 
 
 # ---------------------------------------------------------------- spaces

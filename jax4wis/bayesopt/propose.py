@@ -5,7 +5,8 @@
 1. Fit the GP hyperparameters (``gp.fit``, several L-BFGS starts at once).
 2. Score ``candidates`` (a scrambled Halton set, rotated by a random shift drawn from
    ``key``; integer columns at cell centres) and the incumbent by ln EI.
-3. Local search from the incumbent and the best candidates, vmapped over starts:
+3. Local search from the incumbent, the best candidate and candidates drawn with
+   probability proportional to EI (Optuna's roulette selection), vmapped over starts:
    rounds of L-BFGS ascent of ln EI on the logit of the continuous columns (by default
    with a ladder of step sizes evaluated at once instead of a line search,
    ``ladder.ladder_lbfgs``; optax's zoom line search or projected Adam as options),
@@ -42,7 +43,13 @@ class BOConfig:
     Attributes:
       n_initial: quasi-random (scrambled Halton) trials before the GP takes over.
       n_candidates: quasi-random points scored per proposal.
-      n_local_starts: local searches per proposal (incumbent + best candidates).
+      n_local_starts: local searches per proposal (the incumbent and
+        ``n_local_starts - 1`` candidates, chosen by ``start_selection``).
+      start_selection: which candidates start the local searches: "roulette" (default:
+        the best one, then draws without replacement with probability proportional to
+        EI, as Optuna's GP sampler picks its starts; spreads them over the
+        acquisition's modes) or "top" (the best by EI, which can put
+        every start in one mode; the default before 2026-12-17, bench/README.md).
       local_steps: steps on the continuous columns per local search (per round).
       local_method: how the continuous columns are searched, always on their logit
         (which keeps iterates inside the box): "lbfgs-ladder" (default: L-BFGS whose
@@ -69,6 +76,7 @@ class BOConfig:
     mixed_rounds: int = 3
     int_grid: int = 32
     local_method: str = "lbfgs-ladder"
+    start_selection: str = "roulette"
     output_warp: str = "yeo-johnson"
     gp: gp.GPConfig = gp.GPConfig()
 
@@ -84,6 +92,9 @@ class BOConfig:
             raise ValueError("need local_steps >= 0 and local_lr > 0")
         if self.output_warp not in ("yeo-johnson", "none"):
             raise ValueError(f"output_warp: 'yeo-johnson' or 'none', got {self.output_warp!r}")
+        if self.start_selection not in ("top", "roulette"):
+            raise ValueError(f"start_selection: 'top' or 'roulette', "
+                             f"got {self.start_selection!r}")
         if self.local_method not in ("lbfgs-ladder", "lbfgs", "adam"):
             raise ValueError(f"local_method: 'lbfgs-ladder', 'lbfgs' or 'adam', "
                              f"got {self.local_method!r}")
@@ -215,6 +226,22 @@ def _local_search(score, u0, space: Space, cfg: BOConfig):
     return u, score(u)
 
 
+def start_indices(key, log_ei, k: int, method: str = "roulette"):
+    """Indices of the k candidates that start local searches, the best one first.
+
+    "top": the k largest ``log_ei``. "roulette": the largest, then k - 1 drawn without
+    replacement with probability proportional to EI = exp(log_ei), one after the other
+    (Gumbel top-k: perturbing ln EI by independent Gumbel noise and taking the largest
+    draws exactly that sequence; Optuna draws the same with NumPy's ``choice``).
+    ``-inf`` entries (NaN scores) are drawn only when nothing else is left."""
+    if method == "top" or k < 2:
+        return jax.lax.top_k(log_ei, k)[1]
+    i_max = jnp.argmax(log_ei)
+    g = jax.random.gumbel(key, log_ei.shape, log_ei.dtype)
+    logits = jnp.where(jnp.arange(log_ei.shape[0]) == i_max, -jnp.inf, log_ei + g)
+    return jnp.concatenate([i_max[None], jax.lax.top_k(logits, k - 1)[1]])
+
+
 @functools.partial(jax.jit, static_argnames=("space", "cfg"))
 def propose(seed_and_index, data: gp.GPData, candidates, warm, space: Space,
             cfg: BOConfig):
@@ -256,7 +283,8 @@ def propose(seed_and_index, data: gp.GPData, candidates, warm, space: Space,
     cand = snap(jnp.mod(candidates + shift, 1.0), space)
     cand_val = score_batch(cand)
     cand_val = jnp.where(jnp.isnan(cand_val), -jnp.inf, cand_val)
-    _, top = jax.lax.top_k(cand_val, cfg.n_local_starts - 1)
+    top = start_indices(jax.random.fold_in(key, 2), cand_val, cfg.n_local_starts - 1,
+                        cfg.start_selection)
     starts = jnp.concatenate([data.x[i_best][None], cand[top]], axis=0)
     u_loc, v_loc = jax.vmap(lambda u0: _local_search(score, u0, space, cfg))(starts)
     v_loc = jnp.where(jnp.isnan(v_loc), -jnp.inf, v_loc)

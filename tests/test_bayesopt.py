@@ -393,6 +393,28 @@ def test_resume_from_log_proposes_what_an_uninterrupted_run_does(tmp_path):
         bo.minimize(branin, BRANIN, budget=15, seed=4, log_path=log, progress=False)
 
 
+def test_log_from_before_a_setting_resumes_with_the_old_behaviour(tmp_path):
+    # a log written before start_selection existed (its header lacks the key) was made
+    # with top-k starts: resuming it without a config goes on with those, and proposes
+    # what an uninterrupted top-k run does; today's default config is refused, by name
+    old = bo.BOConfig(start_selection="top")
+    full = bo.minimize(branin, BRANIN, budget=13, seed=5, config=old, progress=False)
+    log = tmp_path / "old.jsonl"
+    bo.minimize(branin, BRANIN, budget=12, seed=5, config=old, log_path=log,
+                progress=False)
+    lines = log.read_text().splitlines()
+    header = json.loads(lines[0])
+    del header["config"]["start_selection"]
+    log.write_text("\n".join([json.dumps(header)] + lines[1:]) + "\n")
+    assert bo.log_config(log) == old
+    with pytest.raises(ValueError, match="start_selection: 'top' in the log, 'roulette'"):
+        bo.minimize(branin, BRANIN, budget=13, seed=5, config=bo.BOConfig(), log_path=log,
+                    progress=False)
+    resumed = bo.minimize(branin, BRANIN, budget=13, seed=5, log_path=log, progress=False)
+    assert [t.params for t in resumed.trials] == [t.params for t in full.trials]
+    assert full.trials[12].phase == "gp"
+
+
 def test_failed_trials_recorded_and_search_goes_on(tmp_path):
     def flaky(p):
         if p["x1"] > 6.0:

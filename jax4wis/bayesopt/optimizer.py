@@ -4,8 +4,10 @@ Determinism: proposal ``t`` (0-based trial index) depends only on the seed, ``t`
 the trials told before it: its key is ``fold_in(key(seed), t)``, the initial design is
 point ``t`` of the seed's scrambled Halton sequence, the GP inputs are recomputed from
 the told parameter dicts, and the hyperparameter fit starts (among others) from the
-last proposal's fit, which each trial records (``gp_raw``, exact in JSON). A run resumed from its log therefore proposes exactly
-what the uninterrupted run would have.
+last proposal's fit, which each trial records (``gp_raw``, exact in JSON). A run resumed
+from its log therefore proposes exactly what the uninterrupted run would have. The
+header records the settings; ``minimize`` resumes with them (``log_config``), also when
+the defaults have changed since the log was begun.
 
 Log format (one JSON object per line, each written, flushed and fsynced before the
 next trial starts)::
@@ -300,15 +302,58 @@ def load_log(path) -> tuple:
     return objs[0], trials
 
 
+#: BOConfig settings added after logs were first written, with the behaviour of the
+#: versions before them: a log whose header lacks one was made with that value.
+ADDED_SETTINGS = {"start_selection": "top"}
+
+
+def _logged_config(header) -> dict:
+    """The header's config as JSON, with settings it predates filled in."""
+    return {**ADDED_SETTINGS, **header["config"]}
+
+
+def log_config(path) -> BOConfig:
+    """The ``BOConfig`` the log at ``path`` was written with (``minimize`` resumes a log
+    with it unless given another; settings added since take the value of the versions
+    before them, ``ADDED_SETTINGS``)."""
+    cfg = dict(_logged_config(load_log(path)[0]))
+    gp_cfg = dict(cfg.pop("gp", {}))
+    for have, cls, pre in ((cfg, BOConfig, ""), (gp_cfg, gp.GPConfig, "gp.")):
+        names = {f.name for f in dataclasses.fields(cls)} - {"gp"}
+        if set(have) != names:
+            raise ValueError(
+                f"{path}: the log's settings do not match this version's (unknown: "
+                f"{sorted(pre + k for k in set(have) - names)}, missing: "
+                f"{sorted(pre + k for k in names - set(have))}); resume it with an "
+                "explicit config")
+    tup = lambda d: {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}  # noqa: E731
+    return BOConfig(**tup(cfg), gp=gp.GPConfig(**tup(gp_cfg)))
+
+
+def _flat(d, pre=""):
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{pre}{k}.") if isinstance(v, dict) else {pre + k: v})
+    return out
+
+
 def resume(opt: Optimizer, path) -> None:
     """Replay the trials of the log at ``path`` into a fresh ``opt`` (its seed, space and
-    config must be the log's): it then asks what the interrupted run would have asked."""
+    config must be the log's, ``log_config``): it then asks what the interrupted run
+    would have asked."""
     header, trials = load_log(path)
     want = opt.header()
-    for k in ("seed", "space", "config"):
+    for k in ("seed", "space"):
         if header[k] != want[k]:
             raise ValueError(f"{path}: the log was written with a different {k} "
                              f"({header[k]!r} != {want[k]!r}); refusing to resume")
+    have, now = _flat(_logged_config(header)), _flat(want["config"])
+    diff = [f"{k}: {have.get(k, '(absent)')!r} in the log, {now.get(k, '(absent)')!r} now"
+            for k in sorted(set(have) | set(now)) if have.get(k, ()) != now.get(k, ())]
+    if diff:
+        raise ValueError(f"{path}: the log was written with other settings ("
+                         + "; ".join(diff) + "); refusing to resume (pass "
+                         "config=bayesopt.log_config(path) to continue it as it began)")
     for tr in trials:
         opt._replay(tr)
     with open(path, "r+") as f:  # drop a torn tail so appends start on a fresh line
@@ -322,24 +367,31 @@ def resume(opt: Optimizer, path) -> None:
 
 def minimize(objective: Callable[[dict], float], space: Space, budget: int, seed: int = 0,
              log_path: str | os.PathLike | None = None, progress: bool = True,
-             n_initial: int | None = None, config: BOConfig = BOConfig()) -> Result:
+             n_initial: int | None = None, config: BOConfig | None = None) -> Result:
     """Minimise ``objective(params) -> float`` over ``space`` in ``budget`` trials.
 
     An exception raised by the objective (``Exception``, not KeyboardInterrupt) or a
     non-finite value marks the trial failed (reason recorded) and the search goes on.
     With ``log_path``, every trial is appended to that JSON-lines file before the next
-    one starts; if the file exists the run resumes from it (same seed, space and config
-    required) and continues to ``budget`` trials in total.
+    one starts; if the file exists the run resumes from it (same seed and space
+    required) and continues to ``budget`` trials in total. ``config``: the settings;
+    None means ``BOConfig()`` for a new run and the log's own (``log_config``) for a
+    resumed one, so that a run started under older defaults goes on as it began.
 
     Returns:
       Result(best_params, best_value, trials).
     """
     if isinstance(budget, bool) or not isinstance(budget, numbers.Integral) or budget < 1:
         raise ValueError(f"budget must be an int >= 1, got {budget!r}")
-    opt = Optimizer(space, seed, n_initial=n_initial, config=config)
     if log_path is not None:
         log_path = os.fspath(log_path)
-        if os.path.exists(log_path) and os.path.getsize(log_path) > 0:
+    resuming = log_path is not None and os.path.exists(log_path) and \
+        os.path.getsize(log_path) > 0
+    if config is None:
+        config = log_config(log_path) if resuming else BOConfig()
+    opt = Optimizer(space, seed, n_initial=n_initial, config=config)
+    if log_path is not None:
+        if resuming:
             resume(opt, log_path)
         else:
             os.makedirs(os.path.dirname(os.path.abspath(log_path)), exist_ok=True)

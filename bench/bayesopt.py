@@ -20,6 +20,8 @@ of them alike.
     # ours again on branin, the peers only on camel6; branin's stored peer rows are kept
     python bench/bayesopt.py --functions branin camel6 --peer-functions camel6 \
         --append --keep-peers
+    # ours against each peer with a bootstrap interval per cell, from a results file
+    python bench/bayesopt.py --compare bench/results/bayesopt.json
 """
 
 from __future__ import annotations
@@ -268,6 +270,54 @@ def _summary(runs, f_min, checkpoints):
     return out
 
 
+def compare(rows, n_boot=20_000, seed=0):
+    """Ours against each peer, function by function and checkpoint by checkpoint, from
+    the rows' per-seed regrets: the seeds on which ours ended lower / higher (the same
+    seeds for both), the difference of the medians (ours minus the peer's) and a
+    bootstrap 95 % interval for it (each optimiser's seeds resampled on their own), and
+    a verdict: "lower" or "higher" when the interval excludes 0, else "tie". Returns
+    a list of dicts (one per function, peer and checkpoint)."""
+    rng = np.random.default_rng(seed)
+    by = {(r["function"], r["optimizer"]): r for r in rows if "status" not in r}
+    out = []
+    for (fname, name), peer in by.items():
+        ours = by.get((fname, "jax4wis"))
+        if name == "jax4wis" or ours is None:
+            continue
+        for k in ("25", "50", "100"):
+            if k not in ours or k not in peer:
+                continue
+            a, b = np.array(ours[k]["per_seed"]), np.array(peer[k]["per_seed"])
+            ia = rng.integers(0, a.size, (n_boot, a.size))
+            ib = rng.integers(0, b.size, (n_boot, b.size))
+            d = np.median(a[ia], axis=1) - np.median(b[ib], axis=1)
+            lo, hi = np.percentile(d, [2.5, 97.5])
+            same = a.size == b.size
+            out.append({"function": fname, "peer": name, "evaluations": int(k),
+                        "median_ours": float(np.median(a)), "median_peer": float(np.median(b)),
+                        "ours_lower_seeds": int(np.sum(a < b)) if same else None,
+                        "ours_higher_seeds": int(np.sum(a > b)) if same else None,
+                        "n_seeds": int(a.size),
+                        "median_diff": float(np.median(a) - np.median(b)),
+                        "median_diff_ci95": [float(lo), float(hi)],
+                        "verdict": "lower" if hi < 0 else "higher" if lo > 0 else "tie"})
+    return out
+
+
+def _print_compare(cmp):
+    if not cmp:
+        return
+    print(f"{'function':16} {'peer':10} {'@':>4} {'ours':>9} {'peer':>9} "
+          f"{'lower/higher':>12} {'median diff [95% CI]':>36}  verdict")
+    for c in cmp:
+        lh = ("-" if c["ours_lower_seeds"] is None
+              else f"{c['ours_lower_seeds']}/{c['ours_higher_seeds']}")
+        lo, hi = c["median_diff_ci95"]
+        print(f"{c['function']:16} {c['peer']:10} {c['evaluations']:4d} "
+              f"{c['median_ours']:9.3g} {c['median_peer']:9.3g} {lh:>12} "
+              f"{c['median_diff']:+11.3g} [{lo:+10.3g}, {hi:+10.3g}]  {c['verdict']}")
+
+
 def parse_overrides(items):
     """BOConfig from NAME=VALUE strings (``gp.NAME`` for the GP's settings); values are
     Python literals, e.g. ``local_steps=20 gp.n_screen=4 gp.gtol=1e-3``."""
@@ -315,7 +365,16 @@ def main(argv=None):
                     "the function not in --peer-functions), so that ours can be rerun "
                     "against a peer run kept from before (the JSON's 'runs' and each "
                     "row's 'from_run' say which run made which rows)")
+    ap.add_argument("--compare", metavar="JSON",
+                    help="run nothing: print, from a results file, ours against each "
+                    "peer per function and checkpoint (seeds lower / higher, the "
+                    "difference of the medians with a bootstrap 95%% interval, and "
+                    "whether that interval excludes 0)")
     a = ap.parse_args(argv)
+    if a.compare:
+        with open(a.compare) as fh:
+            _print_compare(compare(json.load(fh)["rows"]))
+        return
     if a.keep_peers and not a.append:
         raise SystemExit("--keep-peers needs --append")
     config = parse_overrides(a.set)
@@ -412,6 +471,8 @@ def main(argv=None):
         result["rows"] = kept + rows
         result["config"]["functions"] = sorted({r["function"] for r in result["rows"]})
         result["runs"] = runs
+    result["comparison"] = compare(result["rows"])
+    _print_compare(result["comparison"])
     _results.write(result, a.out)
 
 

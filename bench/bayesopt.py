@@ -137,7 +137,8 @@ def _styblinski_tang_min(d):
 #: no choice was made on them. The start selection (BOConfig.start_selection, roulette
 #: against top) was chosen on those eight; levy5 was added to check that choice, with
 #: ours only, before Optuna ran on it. f*: camel6 and shekel10 by Nelder-Mead from the
-#: known minimisers (scipy, 1e-12); the others in closed form.
+#: known minimisers (scipy, 1e-12); Hartmann3 and 6 from the literature; the others in
+#: closed form.
 FUNCTIONS = {
     "branin": (bo.Space((bo.Real("x1", -5.0, 10.0), bo.Real("x2", 0.0, 15.0))), branin,
                0.397887357729739),

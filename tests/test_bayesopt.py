@@ -252,6 +252,10 @@ def test_roulette_starts_are_the_best_then_draws_in_proportion_to_ei():
         idx = np.asarray(jax.vmap(lambda k: propose_mod.start_indices(
             k, jnp.asarray(log_ei), 3))(keys))
         top = np.asarray(propose_mod.start_indices(keys[0], jnp.asarray(log_ei), 3, "top"))
+        # nothing finite besides the best: the rest in index order, none repeated
+        few = np.asarray(propose_mod.start_indices(
+            keys[0], jnp.array([-jnp.inf, 1.0, -jnp.inf, 0.5, -jnp.inf]), 4))
+    np.testing.assert_array_equal(few, [1, 3, 0, 2])
     np.testing.assert_array_equal(top, [1, 3, 5])
     assert np.all(idx[:, 0] == 1)
     assert np.all(idx[:, 1] != idx[:, 2]) and not np.any(np.isin(idx[:, 1:], [1, 4]))

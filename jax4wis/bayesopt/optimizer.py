@@ -324,8 +324,8 @@ def log_config(path) -> BOConfig:
             raise ValueError(
                 f"{path}: the log's settings do not match this version's (unknown: "
                 f"{sorted(pre + k for k in set(have) - names)}, missing: "
-                f"{sorted(pre + k for k in names - set(have))}); resume it with an "
-                "explicit config")
+                f"{sorted(pre + k for k in names - set(have))}): written by another "
+                "version of jax4wis, it cannot be continued by this one")
     tup = lambda d: {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}  # noqa: E731
     return BOConfig(**tup(cfg), gp=gp.GPConfig(**tup(gp_cfg)))
 
@@ -348,12 +348,14 @@ def resume(opt: Optimizer, path) -> None:
             raise ValueError(f"{path}: the log was written with a different {k} "
                              f"({header[k]!r} != {want[k]!r}); refusing to resume")
     have, now = _flat(_logged_config(header)), _flat(want["config"])
-    diff = [f"{k}: {have.get(k, '(absent)')!r} in the log, {now.get(k, '(absent)')!r} now"
+    show = lambda d, k: repr(d[k]) if k in d else "absent"  # noqa: E731
+    diff = [f"{k}: {show(have, k)} in the log, {show(now, k)} now"
             for k in sorted(set(have) | set(now)) if have.get(k, ()) != now.get(k, ())]
     if diff:
         raise ValueError(f"{path}: the log was written with other settings ("
-                         + "; ".join(diff) + "); refusing to resume (pass "
-                         "config=bayesopt.log_config(path) to continue it as it began)")
+                         + "; ".join(diff) + "); refusing to resume (to continue it as "
+                         "it began, pass its own settings, bayesopt.log_config(path), "
+                         "and no other n_initial)")
     for tr in trials:
         opt._replay(tr)
     with open(path, "r+") as f:  # drop a torn tail so appends start on a fresh line

@@ -49,7 +49,7 @@ class BOConfig:
         the best one, then draws without replacement with probability proportional to
         EI, as Optuna's GP sampler picks its starts; spreads them over the
         acquisition's modes) or "top" (the best by EI, which can put
-        every start in one mode; the default before 2026-12-17, bench/README.md).
+        every start in one mode; the default before 2026-12-18, bench/README.md).
       local_steps: steps on the continuous columns per local search (per round).
       local_method: how the continuous columns are searched, always on their logit
         (which keeps iterates inside the box): "lbfgs-ladder" (default: L-BFGS whose
@@ -233,12 +233,15 @@ def start_indices(key, log_ei, k: int, method: str = "roulette"):
     replacement with probability proportional to EI = exp(log_ei), one after the other
     (Gumbel top-k: perturbing ln EI by independent Gumbel noise and taking the largest
     draws exactly that sequence; Optuna draws the same with NumPy's ``choice``).
-    ``-inf`` entries (NaN scores) are drawn only when nothing else is left."""
+    ``-inf`` entries (NaN scores) are taken, lowest index first, only when nothing else
+    is left; no index is repeated (k <= len(log_ei))."""
     if method == "top" or k < 2:
         return jax.lax.top_k(log_ei, k)[1]
     i_max = jnp.argmax(log_ei)
     g = jax.random.gumbel(key, log_ei.shape, log_ei.dtype)
-    logits = jnp.where(jnp.arange(log_ei.shape[0]) == i_max, -jnp.inf, log_ei + g)
+    lowest = jnp.finfo(log_ei.dtype).min  # below every finite ln EI + noise, above -inf
+    logits = jnp.where(jnp.isfinite(log_ei), log_ei + g, lowest)
+    logits = jnp.where(jnp.arange(log_ei.shape[0]) == i_max, -jnp.inf, logits)
     return jnp.concatenate([i_max[None], jax.lax.top_k(logits, k - 1)[1]])
 
 
@@ -249,7 +252,8 @@ def propose(seed_and_index, data: gp.GPData, candidates, warm, space: Space,
 
     Args:
       seed_and_index: (2,) uint32 [seed, trial index]; the trial's key is
-        ``fold_in(key(seed), index)`` (fit restarts and the candidate shift). Built
+        ``fold_in(key(seed), index)`` (fit restarts, the candidate shift and the
+        roulette draws of the local-search starts). Built
         inside so that one ask is one dispatch.
       data: padded training data (u in the unit cube, standardised y), float64.
       candidates: (C, D) [unit cube] base quasi-random set (rotated here per key).

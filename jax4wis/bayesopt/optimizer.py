@@ -278,6 +278,12 @@ def append_log(path, obj) -> None:
         os.fsync(f.fileno())
 
 
+def _check_header(obj, path):
+    if not isinstance(obj, dict) or obj.get("kind") != "header" or \
+            obj.get("format") != LOG_FORMAT:
+        raise ValueError(f"{path}: not a {LOG_FORMAT} log (no header line)")
+
+
 def load_log(path) -> tuple:
     """(header dict, [Trial]) from a log. Every line must parse, except a torn last line
     (no final newline: a crash mid-write), which is ignored."""
@@ -292,8 +298,7 @@ def load_log(path) -> tuple:
             objs.append(json.loads(ln))
         except json.JSONDecodeError:
             raise ValueError(f"{path}: line {k + 1} is not JSON") from None
-    if not objs or objs[0].get("kind") != "header" or objs[0].get("format") != LOG_FORMAT:
-        raise ValueError(f"{path}: not a {LOG_FORMAT} log (no header line)")
+    _check_header(objs[0] if objs else None, path)
     trials = []
     for o in objs[1:]:
         if o.get("kind") != "trial":
@@ -316,7 +321,14 @@ def log_config(path) -> BOConfig:
     """The ``BOConfig`` the log at ``path`` was written with (``minimize`` resumes a log
     with it unless given another; settings added since take the value of the versions
     before them, ``ADDED_SETTINGS``)."""
-    cfg = dict(_logged_config(load_log(path)[0]))
+    with open(path) as f:  # the header line only (the trials are resume's to read)
+        first = f.readline()
+    try:
+        header = json.loads(first)
+    except json.JSONDecodeError:
+        header = None
+    _check_header(header, path)
+    cfg = dict(_logged_config(header))
     gp_cfg = dict(cfg.pop("gp", {}))
     for have, cls, pre in ((cfg, BOConfig, ""), (gp_cfg, gp.GPConfig, "gp.")):
         names = {f.name for f in dataclasses.fields(cls)} - {"gp"}

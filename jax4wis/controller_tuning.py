@@ -452,14 +452,8 @@ def run_bayes(prob: Problem, out_dir, trials: int, budget_s: float | None,
 
     os.makedirs(out_dir, exist_ok=True)
     log_path, hist_path = (os.path.join(out_dir, n) for n in ("trials.jsonl", "history.jsonl"))
-    resuming = os.path.exists(log_path) and os.path.getsize(log_path) > 0
     # a resumed run goes on with the settings it began with, even under newer defaults
-    opt = bo.Optimizer(search_space(prob), seed=prob.setup.seed,
-                       config=bo.log_config(log_path) if resuming else bo.BOConfig())
-    if resuming:
-        bo.resume(opt, log_path)
-    else:
-        bo.append_log(log_path, opt.header())
+    opt = bo.open_run(search_space(prob), prob.setup.seed, log_path)
     hist = _read_jsonl(hist_path)[:len(opt.trials)]
     _rewrite_jsonl(hist_path, hist)
     elapsed = hist[-1]["elapsed_s"] if hist else 0.0

@@ -23,11 +23,11 @@ Example::
 
 from jax4wis.bayesopt.gp import GPConfig
 from jax4wis.bayesopt.optimizer import (Optimizer, Result, Trial, append_log, load_log,
-                                        log_config, minimize, resume)
+                                        log_config, minimize, open_run, resume)
 from jax4wis.bayesopt.plot import plot_trials
 from jax4wis.bayesopt.propose import BOConfig
 from jax4wis.bayesopt.space import Integer, Real, Space, paper_lstm_space
 
 __all__ = ["BOConfig", "GPConfig", "Integer", "Optimizer", "Real", "Result", "Space",
-           "Trial", "append_log", "load_log", "log_config", "minimize", "paper_lstm_space",
-           "plot_trials", "resume"]
+           "Trial", "append_log", "load_log", "log_config", "minimize", "open_run",
+           "paper_lstm_space", "plot_trials", "resume"]

@@ -379,6 +379,27 @@ def resume(opt: Optimizer, path) -> None:
             os.fsync(f.fileno())
 
 
+def open_run(space: Space, seed: int, log_path: str | os.PathLike,
+             n_initial: int | None = None, config: BOConfig | None = None) -> Optimizer:
+    """An ``Optimizer`` whose run is logged at ``log_path``.
+
+    A log with content is resumed (``resume``: same seed and space required), with its
+    own settings (``log_config``) where ``config`` is None, so that a run begun under
+    older defaults goes on as it began. Otherwise a new run starts (``config`` None:
+    ``BOConfig()``) and its header is written there, folders created."""
+    log_path = os.fspath(log_path)
+    resuming = os.path.exists(log_path) and os.path.getsize(log_path) > 0
+    if config is None:
+        config = log_config(log_path) if resuming else BOConfig()
+    opt = Optimizer(space, seed, n_initial=n_initial, config=config)
+    if resuming:
+        resume(opt, log_path)
+    else:
+        os.makedirs(os.path.dirname(os.path.abspath(log_path)), exist_ok=True)
+        append_log(log_path, opt.header())
+    return opt
+
+
 def minimize(objective: Callable[[dict], float], space: Space, budget: int, seed: int = 0,
              log_path: str | os.PathLike | None = None, progress: bool = True,
              n_initial: int | None = None, config: BOConfig | None = None) -> Result:
@@ -387,29 +408,21 @@ def minimize(objective: Callable[[dict], float], space: Space, budget: int, seed
     An exception raised by the objective (``Exception``, not KeyboardInterrupt) or a
     non-finite value marks the trial failed (reason recorded) and the search goes on.
     With ``log_path``, every trial is appended to that JSON-lines file before the next
-    one starts; if the file exists the run resumes from it (same seed and space
-    required) and continues to ``budget`` trials in total. ``config``: the settings;
-    None means ``BOConfig()`` for a new run and the log's own (``log_config``) for a
-    resumed one, so that a run started under older defaults goes on as it began.
+    one starts; if the file exists the run resumes from it (``open_run``: same seed and
+    space required) and continues to ``budget`` trials in total. ``config``: the
+    settings; None means ``BOConfig()`` for a new run and the log's own (``log_config``)
+    for a resumed one, so that a run started under older defaults goes on as it began.
 
     Returns:
       Result(best_params, best_value, trials).
     """
     if isinstance(budget, bool) or not isinstance(budget, numbers.Integral) or budget < 1:
         raise ValueError(f"budget must be an int >= 1, got {budget!r}")
-    if log_path is not None:
-        log_path = os.fspath(log_path)
-    resuming = log_path is not None and os.path.exists(log_path) and \
-        os.path.getsize(log_path) > 0
-    if config is None:
-        config = log_config(log_path) if resuming else BOConfig()
-    opt = Optimizer(space, seed, n_initial=n_initial, config=config)
-    if log_path is not None:
-        if resuming:
-            resume(opt, log_path)
-        else:
-            os.makedirs(os.path.dirname(os.path.abspath(log_path)), exist_ok=True)
-            append_log(log_path, opt.header())
+    if log_path is None:
+        opt = Optimizer(space, seed, n_initial=n_initial,
+                        config=BOConfig() if config is None else config)
+    else:
+        opt = open_run(space, seed, log_path, n_initial=n_initial, config=config)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=budget, initial=min(len(opt.trials), budget), disable=not progress,

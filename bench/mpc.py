@@ -27,7 +27,7 @@ import osqp
 import scipy.sparse as sp
 
 import _results  # noqa: E402  (bench/ is on sys.path when run as a script)
-from jax4wis import apf, closed_loop, mpc, qp, units
+from jax4wis import apf, closed_loop, mpc, qp, scenarios, units
 from jax4wis.params import VehicleParams
 
 
@@ -78,15 +78,15 @@ def bench_qp(n, repeats):
     assert np.all(a == a[:1])
     shared = list(qps[:2]) + [qps[2][0]] + list(qps[3:])
     axes = (0, 0, None, 0, 0, 0)
-    admm = dict(tol=mcfg.qp_tol, maxiter=mcfg.qp_maxiter)
+    admm = dict(settings=mcfg.qp)
     variants = [("ADMM + polish, compacted batch (jax4wis.qp.solve_batch)",
                  jax.jit(lambda *a: qp.solve_batch(*a[:5], x_scale=a[5], **admm))),
                 ("ADMM + polish, vmap(jax4wis.qp.solve)",
                  jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5], **admm),
                                   in_axes=axes))),
                 ("jaxopt BoxOSQP (batched, equilibrated)",
-                 jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5], method="boxosqp",
-                                                      tol=1e-5, maxiter=500), in_axes=axes)))]
+                 jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5], settings=qp.QPSettings(
+                     method="boxosqp", tol=1e-5, maxiter=500)), in_axes=axes)))]
     rows = []
     for name, solve in variants:
         t0 = time.perf_counter()
@@ -130,7 +130,7 @@ def bench_loop(batches, seconds):
         rng = np.random.default_rng(b)
         mus = rng.uniform(0.2, 0.85, b)
         scen = jax.tree.map(lambda *v: jnp.stack(v), *[
-            closed_loop.paper_scenario(speed=units.kmh(80.0), mu_low=float(m)) for m in mus])
+            scenarios.paper_scenario(speed=units.kmh(80.0), mu_low=float(m)) for m in mus])
         run = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(p, mpc.TUNED, sc, n, cfg)[1].y))
         t0 = time.perf_counter()
         jax.block_until_ready(run(scen))

@@ -19,7 +19,7 @@ obstacle; eq. 6's barrier keeps it on the road, and its asymmetry (the right edg
 nearer) makes the path pass the obstacle on the left. The constants were chosen (by a
 scan over A_o, A_l, sigma_x) so the reference at 80 km/h peaks about 1.8 m left of the
 lane centre (1.9 m; the paper: 1.8 m), with a peak heading of 8.4 deg, and is back in the
-lane 50 m after the obstacle (DESIGN.md section 5).
+lane 50 m after the obstacle (docs/design.md section 5).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ One pure control step (100 Hz) of ``step`` runs, in order:
 1. the estimator of the tire forces and the lateral speed:
    - ``oracle``: the plant's true tire forces and side-slip (an upper bound);
    - ``none``: a linear-tire guess, F_x = T / R_e from the motor torques, F_y = C_i alpha_i,
-     with the side-slip of eq. 21-22 (corrected, DESIGN.md section 4) integrated from
+     with the side-slip of eq. 21-22 (corrected, docs/design.md section 4) integrated from
      those forces;
    - ``ekf``: the 15-state EKF (``ekf.py``) on the nine measurements of Table V, with
      the measured (actual) steer angles and motor torques as inputs; its own v_y;
@@ -34,11 +34,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-from flax import struct
 
-from jax4wis import apf, dyc, ekf, mpc, qp, rollout, sensors, units, vehicle
-from jax4wis.params import WHEELS, PlantConfig, RoadParams, VehicleParams
+from jax4wis import apf, dyc, ekf, models, mpc, qp, rollout, sensors, vehicle
+from jax4wis.scenarios import Scenario
+from jax4wis.params import WHEELS, PlantConfig, VehicleParams
 from jax4wis.vehicle import Command, VehicleState
 
 CONTROLLERS = ("fws", "4wis", "4wisd-dyc")
@@ -99,17 +98,6 @@ class LoopConfig:
         return self.mpc
 
 
-@struct.dataclass
-class Scenario:
-    road: RoadParams      # friction map
-    scene: apf.Scene      # obstacle and road geometry
-    speed: jax.Array      # [m/s] initial and target speed
-    noise_seed: jax.Array = struct.field(default_factory=lambda: jnp.zeros((), jnp.int32))
-    # multiplies the noise standard deviations of ``LoopConfig.noise_case``: with case 1,
-    # gains 0, 1 and sqrt(2) give cases 0, 1 and 2 in one compiled batch
-    noise_gain: jax.Array = struct.field(default_factory=lambda: jnp.ones((), jnp.float32))
-
-
 class Carry(NamedTuple):
     plant: VehicleState
     u_prev: jax.Array     # (4,) [rad] steer command of the last step
@@ -151,44 +139,6 @@ class Log(NamedTuple):
     mu: jax.Array         # (4,) friction under the tires
     meas_skipped: jax.Array  # EKF steps so far with a non-finite measurement skipped
     off_road: jax.Array   # bool, frozen off the road (``LoopConfig.stop_off_road``)
-
-
-def paper_scenario(speed=80.0 / 3.6, mu_low=0.2, patch=(45.0, 85.0), obstacle_x=60.0):
-    """The paper's scene: 80 km/h, an obstacle in the lane, a full-width low-mu patch
-    (0.85 -> 0.2 -> 0.85; the paper does not say where: we lay it over the avoidance)."""
-    return Scenario(road=RoadParams.patch(0.85, mu_low, *patch),
-                    scene=apf.Scene(obstacle_x=jnp.asarray(obstacle_x, jnp.result_type(float))),
-                    speed=jnp.asarray(speed, jnp.result_type(float)))
-
-
-def random_specs(n: int, seed: int, stream: int, mu_low, patch_start, patch_length,
-                 speed_kmh, obstacle_x) -> list[dict]:
-    """``n`` random friction scenarios as plain dicts (host-side, seeded by
-    ``[seed, stream]``): a full-width patch of friction ``mu_low`` (lo, hi) starting at
-    ``patch_start`` and ``patch_length`` long [m], ``speed_kmh``, an obstacle at
-    ``obstacle_x`` [m] in the lane, and a noise seed; every range is (lo, hi), drawn
-    uniformly in that order (``scenario_from_spec`` makes a Scenario of one)."""
-    rng = np.random.default_rng([seed, stream])
-    out = []
-    for _ in range(n):
-        x0 = float(rng.uniform(*patch_start))
-        out.append({"mu_low": float(rng.uniform(*mu_low)), "patch_x0_m": x0,
-                    "patch_x1_m": x0 + float(rng.uniform(*patch_length)),
-                    "speed_kmh": float(rng.uniform(*speed_kmh)),
-                    "obstacle_x_m": float(rng.uniform(*obstacle_x)),
-                    "noise_seed": int(rng.integers(0, 2**31 - 1))})
-    return out
-
-
-def scenario_from_spec(sp: dict, noise_gain=0.0, dtype=None) -> Scenario:
-    """The Scenario of one ``random_specs`` entry (mu 0.85 outside the patch)."""
-    f = jnp.result_type(float) if dtype is None else dtype
-    return Scenario(
-        road=RoadParams.patch(0.85, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
-        scene=apf.Scene(obstacle_x=jnp.asarray(sp["obstacle_x_m"], f)),
-        speed=jnp.asarray(units.kmh(sp["speed_kmh"]), f),
-        noise_seed=jnp.asarray(sp["noise_seed"], jnp.int32),
-        noise_gain=jnp.asarray(noise_gain, f))
 
 
 def _check_lstm(cfg: LoopConfig, lstm_est):
@@ -242,8 +192,8 @@ def _on_scenario_axes(tree, ref):
     as one control step makes it anyway. ``lax.scan``'s batching rule otherwise finds
     which carry leaves are batched by a fixpoint, re-batching the whole step once more
     for the leaves that start unbatched (a zeros constant is unbatched; ``0 * ref`` is
-    not): measured, that halves the equations batched when tracing a vmapped loop
-    (11k -> 5k) and the time to trace it (4.9 -> 2.7 s). Values are unchanged; a
+    not): avoiding that second pass makes a vmapped loop quicker to trace. Values are
+    unchanged; a
     non-finite ``ref`` (the speed) makes the plant's start non-finite in any case.
     """
     zero = 0 * ref
@@ -253,17 +203,6 @@ def _on_scenario_axes(tree, ref):
             return v | (zero != 0)
         return v + zero.astype(v.dtype)
     return jax.tree.map(on, tree)
-
-
-def sideslip_step(params: VehicleParams, beta, vx, r, delta, fx, fy, dt):
-    """One Euler step of the side-slip dynamics from tire forces (eq. 21, corrected,
-    DESIGN.md section 4): m v (dbeta/dt + r) = sum_i Fx_i sin(d_i - beta) +
-    Fy_i cos(d_i - beta), with v ~ vx. Returns (beta, vy = vx tan beta) (eq. 22)."""
-    vx = jnp.maximum(vx, 1.0)
-    d = delta - beta
-    beta_dot = jnp.sum(fx * jnp.sin(d) + fy * jnp.cos(d)) / (params.mass * vx) - r
-    beta = beta + dt * beta_dot
-    return beta, vx * jnp.tan(beta)
 
 
 def _readings(key, cfg: LoopConfig, gain, consumer, s, out):
@@ -293,15 +232,14 @@ def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
         idx = [LOOP_CHANNELS.index(ch) for ch in lstm_est.config.input_channels]
         carry, y = lstm.step(lstm_est, c.lstm, avail[jnp.asarray(idx)])
         fx, fy = y[:4], y[4:8]
-        beta, vy = sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
+        beta, vy = models.sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
         return fx, fy, beta, vy, c.ekf, carry
     # "none": linear-tire guess driven by the known motor torques
     vx = jnp.maximum(s.vx, 1.0)
     vy_hat = vx * jnp.tan(c.beta_hat)
-    cst = jnp.stack([params.cf, params.cf, params.cr, params.cr])
     fx = s.torque / params.r_eff
-    fy = cst * (s.delta - (vy_hat + params.wheel_x * s.r) / vx)
-    beta, vy = sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
+    fy = models.linear_lateral_forces(params, s.delta, vx, vy_hat, s.r)
+    beta, vy = models.sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
     return fx, fy, beta, vy, c.ekf, c.lstm
 
 
@@ -309,7 +247,7 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
          cfg: LoopConfig, lstm_est=None, gains: dyc.DYCGains | None = None):
     """One control period. Returns (Carry, Log). ``lstm_est``: the trained estimator
     (``lstm.load``) when ``cfg.estimator == "lstm"``. ``gains``: the DYC's gains as
-    arrays (tunable, differentiable), default ``cfg.dyc``'s."""
+    arrays (tunable, differentiable), default ``dyc.DYCGains()``."""
     s = c.plant
     dt = cfg.plant.control_dt
     zero4 = jnp.zeros(4, s.vx.dtype)
@@ -328,10 +266,10 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
 
     if cfg.controller == "4wisd-dyc":
         mu_true = jnp.mean(out.mu)
-        fz_qs = dyc.quasi_static_loads(params, out.ax, out.ay)
+        fz_qs = models.quasi_static_loads(params, out.ax, out.ay)
         util = jnp.max(jnp.sqrt(fx_hat**2 + fy_hat**2) / jnp.maximum(fz_qs, 1.0))
         mu = dyc.friction_for_bound(cfg.dyc, mu_true, jnp.clip(util, 0.1, 1.2))
-        g = cfg.dyc if gains is None else gains
+        g = dyc.DYCGains() if gains is None else gains
         r_t, r_des = dyc.desired_yaw_rate(g, params, c.r_t, s.vx, u, mu, dt)
         mz, _ = dyc.yaw_moment(g, params, s.r, r_des, beta_hat, fy_hat, s.delta)
         t_dyc = dyc.torque_split(params, mz, s.delta, fz_qs)
@@ -340,8 +278,7 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
 
     err = scen.speed - s.vx
     integ = jnp.clip(c.integ + dt * err, -cfg.integ_max, cfg.integ_max)
-    resist = (params.f_rr * params.mass * params.g
-              + 0.5 * params.rho_air * params.cd_area * s.vx * jnp.abs(s.vx))
+    resist = params.f_rr * params.mass * params.g + models.drag_force(params, s.vx)
     f_req = params.mass * (cfg.speed_kp * err + cfg.speed_ki * integ) + resist
     torque = jnp.clip(0.25 * f_req * params.r_eff + t_dyc, -params.torque_max,
                       params.torque_max)

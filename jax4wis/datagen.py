@@ -29,21 +29,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax4wis import manoeuvres, rollout, sensors, units, vehicle
-from jax4wis.params import PlantConfig, RoadParams, VehicleParams, WHEELS
+from jax4wis.params import PlantConfig, RoadParams, VehicleParams
 
-SCHEMA_VERSION = 1
-GROUPS = {
-    "sensors": sensors.CHANNELS,
-    "inputs": tuple(f"steer_cmd_{w}" for w in WHEELS) + tuple(f"torque_cmd_{w}" for w in WHEELS),
-    "forces": tuple(f"fx_{w}" for w in WHEELS) + tuple(f"fy_{w}" for w in WHEELS),
-    "truth": (tuple(f"fz_{w}" for w in WHEELS) + tuple(f"mu_{w}" for w in WHEELS)
-              + tuple(f"steer_{w}" for w in WHEELS) + tuple(f"torque_{w}" for w in WHEELS)),
-}
 N_PATCHES = 2
-_PLANT_RATE_HZ = 1000
 
 
-class Scenario(NamedTuple):
+class Case(NamedTuple):
+    """One open-loop rollout's settings (a closed-loop scene is ``scenarios.Scenario``)."""
+
     speed: jax.Array                # [m/s] initial speed
     road: RoadParams                # friction map with N_PATCHES patches
     manoeuvre: manoeuvres.Manoeuvre
@@ -55,7 +48,7 @@ def linear_steer_for(params: VehicleParams, speed, ay):
     return ay * (params.wheelbase + params.understeer_gradient * speed**2) / speed**2
 
 
-def sample_scenario(params: VehicleParams, key, seconds) -> Scenario:
+def sample_case(params: VehicleParams, key, seconds) -> Case:
     """One random scenario (vmap over keys for a batch).
 
     Speed 40-120 km/h; base friction 0.5-1.0 with two patches of friction 0.1-1.0,
@@ -86,7 +79,7 @@ def sample_scenario(params: VehicleParams, key, seconds) -> Scenario:
     man = manoeuvres.Manoeuvre(
         kind=kind, amplitude=amp, t0=u(kp[0], 0.5, 2.0), period=u(kp[1], lo, hi),
         rear_ratio=u(kp[2], -0.5, 0.5), torque_amp=u(ks[10], 0.0, 400.0))
-    return Scenario(speed=speed, road=road, manoeuvre=man, key=ks[11])
+    return Case(speed=speed, road=road, manoeuvre=man, key=ks[11])
 
 
 def _log(params, road, s, cmd):
@@ -100,7 +93,7 @@ def _log(params, road, s, cmd):
     }
 
 
-def run_scenario(params: VehicleParams, scen: Scenario, n_steps: int, cfg: PlantConfig):
+def run_case(params: VehicleParams, scen: Case, n_steps: int, cfg: PlantConfig):
     """Roll one scenario out; returns the logged groups, each (n_steps, C)."""
     t = jnp.arange(n_steps) * cfg.control_dt
     steer, torque = manoeuvres.commands(params, scen.manoeuvre, t, scen.speed, scen.key)
@@ -109,7 +102,7 @@ def run_scenario(params: VehicleParams, scen: Scenario, n_steps: int, cfg: Plant
     return logs
 
 
-def scenario_table(scen: Scenario):
+def case_table(scen: Case):
     """Per-scenario settings as JSON-ready lists (SI units, names in keys)."""
     m = scen.manoeuvre
     r = scen.road
@@ -121,14 +114,6 @@ def scenario_table(scen: Scenario):
         "mu_base": to(r.mu_base), "patch_mu": to(r.patch_mu), "patch_x0_m": to(r.patch_x0),
         "patch_x1_m": to(r.patch_x1), "patch_y0_m": to(r.patch_y0), "patch_y1_m": to(r.patch_y1),
     }
-
-
-def config_for_rate(rate_hz) -> PlantConfig:
-    """Plant at 1 kHz, logging (and holding commands) at ``rate_hz``, a divisor of 1000."""
-    n_sub = _PLANT_RATE_HZ / rate_hz if rate_hz > 0 else 0
-    if rate_hz <= 0 or abs(n_sub - round(n_sub)) > 1e-9 or round(n_sub) < 1:
-        raise ValueError(f"rate must divide the plant's {_PLANT_RATE_HZ} Hz, got {rate_hz} Hz")
-    return PlantConfig(dt=1.0 / _PLANT_RATE_HZ, n_sub=int(round(n_sub)))
 
 
 _BATCH_FNS = {}
@@ -148,8 +133,8 @@ def make_batch_fn(params: VehicleParams, n_steps: int, cfg: PlantConfig):
 
     @jax.jit
     def batch(keys):
-        scen = jax.vmap(lambda k: sample_scenario(params, k, seconds))(keys)
-        logs = jax.vmap(lambda sc: run_scenario(params, sc, n_steps, cfg))(scen)
+        scen = jax.vmap(lambda k: sample_case(params, k, seconds))(keys)
+        logs = jax.vmap(lambda sc: run_case(params, sc, n_steps, cfg))(scen)
         return scen, logs
     return batch
 
@@ -193,7 +178,7 @@ def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
         raise ValueError(f"scenarios: must be >= 1, got {n_scenarios}")
     if not seconds > 0:
         raise ValueError(f"seconds: must be > 0, got {seconds}")
-    cfg = config_for_rate(rate_hz)
+    cfg = PlantConfig.at_rate(rate_hz)
     n_steps = int(round(seconds * rate_hz))
     if n_steps < 1:
         raise ValueError(f"seconds x rate gives no sample: {seconds} s at {rate_hz} Hz")
@@ -213,19 +198,19 @@ def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
         ok = finite_rows(logs) & real
         for i in idx[real & ~ok]:
             dropped.append({"index": int(i), "seed": int(seed)})
-        t = scenario_table(jax.tree.map(lambda a: np.asarray(a)[ok], scen._replace(key=None)))
+        t = case_table(jax.tree.map(lambda a: np.asarray(a)[ok], scen._replace(key=None)))
         t["index"] = idx[ok].tolist()
         table = t if table is None else {k: table[k] + t[k] for k in table}
         n_written += write_shard(out_dir, shards, logs, ok)
         bar.update(int(real.sum()))
     bar.close()
     meta = {
-        "schema_version": SCHEMA_VERSION,
+        "schema_version": sensors.SCHEMA_VERSION,
         "seed": int(seed), "seconds": float(seconds), "rate_hz": float(rate_hz),
         "plant_dt_s": cfg.dt, "samples_per_scenario": n_steps,
         "scenarios_requested": int(n_scenarios), "scenarios_written": n_written,
         "scenarios_dropped_nonfinite": len(dropped), "dropped": dropped,
-        "channels": {g: list(c) for g, c in GROUPS.items()},
+        "channels": {g: list(c) for g, c in sensors.GROUPS.items()},
         "shards": shards,
         "params": _params_json(params),
         "scenarios": table,
@@ -258,13 +243,13 @@ class WindowLoader:
     """
 
     def __init__(self, path, window, batch_size, stride=None,
-                 input_channels=sensors.IMU_CHANNELS, target_channels=GROUPS["forces"],
+                 input_channels=sensors.IMU_CHANNELS, target_channels=sensors.GROUPS["forces"],
                  scenarios=None, shuffle=True, seed=0, drop_last=True):
         with open(os.path.join(path, "metadata.json")) as f:
             self.meta = json.load(f)
-        if self.meta.get("schema_version") != SCHEMA_VERSION:
+        if self.meta.get("schema_version") != sensors.SCHEMA_VERSION:
             raise ValueError(f"{path}: schema {self.meta.get('schema_version')}, "
-                             f"expected {SCHEMA_VERSION}")
+                             f"expected {sensors.SCHEMA_VERSION}")
         t = self.meta["samples_per_scenario"]
         if not 1 <= window <= t:
             raise ValueError(f"window must be in [1, {t}] samples, got {window}")

@@ -1,6 +1,6 @@
 """Sliding-mode direct yaw-moment control and the four-motor torque split (eq. 39-49).
 
-Upper level (eq. 39-47), as DESIGN.md section 5 reads the paper:
+Upper level (eq. 39-47), as docs/design.md section 5 reads the paper:
 
     s = r - r_des + eta (beta_hat - beta_des),          beta_des = 0 (eq. 41)
     r_o = vx / (L + m vx^2 (lr Cr - lf Cf) / (2 Cf Cr L)) delta_F       (eq. 42, per-tire C)
@@ -9,7 +9,7 @@ Upper level (eq. 39-47), as DESIGN.md section 5 reads the paper:
     Mz = -k1 sat(s / Phi) - k2 s - M_lat(F_hat_y, delta)               (eq. 45)
 
 where M_lat = sum_i Fy_i (x_i cos delta_i + y_i sin delta_i) is the yaw moment of the
-estimated lateral forces, with moment arms from the wheel positions (DESIGN.md
+estimated lateral forces, with moment arms from the wheel positions (docs/design.md
 section 1; the printed eq. 44-45 mix signs).
 
 Lower level (eq. 48-49): wheel i's longitudinal force Fx_i has the yaw-moment arm
@@ -33,40 +33,27 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jax4wis.params import VehicleParams
+from jax4wis import models
+from jax4wis.params import MU_NOMINAL, VehicleParams
 
 MU_MODES = ("nominal", "estimated", "oracle")
 
 
 @dataclasses.dataclass(frozen=True)
 class DYCConfig:
-    """Attributes (the paper gives eta only; the rest are our documented choices):
-      eta: [s] side-slip weight in the sliding surface (paper: 0.01).
-      k1: [N m] switching gain; k2: [N m s] proportional gain; phi: [rad/s] boundary layer.
-      tau_r: [s] desired-yaw-rate lag time constant.
+    """Static DYC settings (its gains are ``DYCGains``, arrays). Attributes:
       mu_mode: friction the r_des bound uses: "nominal" (mu_nominal), "estimated", "oracle".
       mu_nominal: [-] the nominal friction.
-      """
+    """
 
-    eta: float = 0.01
-    k1: float = 2000.0
-    k2: float = 20000.0
-    phi: float = 0.05
-    tau_r: float = 0.1
     mu_mode: str = "nominal"
-    mu_nominal: float = 0.85
+    mu_nominal: float = MU_NOMINAL
 
     def __post_init__(self):
         if self.mu_mode not in MU_MODES:
             raise ValueError(f"mu_mode: one of {MU_MODES}, got {self.mu_mode!r}")
-        for name in ("eta", "k1", "k2", "phi", "tau_r", "mu_nominal"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
-
-    def gains(self) -> "DYCGains":
-        """The tunable gains as arrays."""
-        return DYCGains(**{k: jnp.asarray(getattr(self, k), jnp.result_type(float))
-                           for k in GAIN_NAMES})
+        if not self.mu_nominal > 0:
+            raise ValueError(f"mu_nominal: must be > 0, got {self.mu_nominal}")
 
 
 #: the DYC's tunable (and differentiable) numbers
@@ -75,25 +62,24 @@ GAIN_NAMES = ("eta", "k1", "k2", "phi", "tau_r")
 
 @struct.dataclass
 class DYCGains:
-    """``DYCConfig``'s gains as a pytree of arrays, for tuning and gradients
-    (``closed_loop.step(..., gains=)``); same names, units and meaning. Wherever a
-    function here reads a gain it takes either a DYCConfig or a DYCGains."""
+    """The DYC's gains as arrays (tunable and differentiable without recompiling, like
+    ``mpc.MPCWeights``); the paper gives eta only, the rest are our documented choices."""
 
-    eta: jax.Array
-    k1: jax.Array
-    k2: jax.Array
-    phi: jax.Array
-    tau_r: jax.Array
+    eta: jax.Array = struct.field(default=0.01)      # [s] side-slip weight in s (paper 0.01)
+    k1: jax.Array = struct.field(default=2000.0)     # [N m] switching gain
+    k2: jax.Array = struct.field(default=20000.0)    # [N m s] proportional gain
+    phi: jax.Array = struct.field(default=0.05)      # [rad/s] boundary layer
+    tau_r: jax.Array = struct.field(default=0.1)     # [s] desired-yaw-rate lag
+
+    def as_arrays(self, dtype=None) -> "DYCGains":
+        """The same gains as arrays of ``dtype`` (default the float type in use)."""
+        f = jnp.result_type(float) if dtype is None else dtype
+        return jax.tree.map(lambda v: jnp.asarray(v, f), self)
 
 
-def bicycle_yaw_rate(params: VehicleParams, vx, delta_f):
-    """[rad/s] steady-state yaw rate of the linear bicycle model (eq. 42)."""
-    return vx / (params.wheelbase + params.understeer_gradient * vx * vx) * delta_f
-
-
-def desired_yaw_rate(cfg: DYCConfig | DYCGains, params, r_t, vx, delta, mu, dt):
+def desired_yaw_rate(cfg: DYCGains, params, r_t, vx, delta, mu, dt):
     """Advance the lag state r_t by ``dt`` and return (r_t, r_des) (eq. 40-43)."""
-    r_o = bicycle_yaw_rate(params, vx, 0.5 * (delta[0] + delta[1]))
+    r_o = models.bicycle_yaw_rate(params, vx, 0.5 * (delta[0] + delta[1]))
     r_t = r_t + dt * (r_o - r_t) / cfg.tau_r
     bound = 0.85 * mu * params.g / jnp.maximum(vx, 1.0)
     return r_t, jnp.clip(r_t, -bound, bound)
@@ -104,24 +90,12 @@ def lateral_yaw_moment(params: VehicleParams, fy, delta):
     return jnp.sum(fy * (params.wheel_x * jnp.cos(delta) + params.wheel_y * jnp.sin(delta)))
 
 
-def yaw_moment(cfg: DYCConfig | DYCGains, params, r, r_des, beta_hat, fy_hat, delta):
+def yaw_moment(cfg: DYCGains, params, r, r_des, beta_hat, fy_hat, delta):
     """Sliding-mode yaw-moment request Mz [N m] (eq. 39, 45) and the surface s."""
     s = r - r_des + cfg.eta * beta_hat
     sat = jnp.clip(s / cfg.phi, -1.0, 1.0)
     mz = -cfg.k1 * sat - cfg.k2 * s - lateral_yaw_moment(params, fy_hat, delta)
     return mz, s
-
-
-def quasi_static_loads(params: VehicleParams, ax, ay):
-    """(4,) [N] wheel loads from measured accelerations (longitudinal and lateral transfer)."""
-    wb, h = params.lf + params.lr, params.h_cg
-    m, g = params.mass, params.g
-    front = 0.5 * m * (g * params.lr - ax * h) / wb
-    rear = 0.5 * m * (g * params.lf + ax * h) / wb
-    lat = m * ay * h / params.track   # total left-right transfer, shared by static load
-    f_share, r_share = params.lr / wb, params.lf / wb
-    return jnp.stack([front - lat * f_share, front + lat * f_share,
-                      rear - lat * r_share, rear + lat * r_share])
 
 
 def _fx_arm(params: VehicleParams, delta):

@@ -19,10 +19,10 @@ with body forces Fxb_i = Fx_i cos d_i - Fy_i sin d_i, Fyb_i = Fx_i sin d_i + Fy_
                                                   (f12-f15, linear-tire target)
 
 Where we depart from the print, and why:
-- f3: moment arms from the wheel positions (DESIGN.md section 1). The printed
+- f3: moment arms from the wheel positions (docs/design.md section 1). The printed
   ``-0.5 t_w (-x8 cos u1 + ...)`` gives a left-wheel drive force a positive yaw moment,
   the opposite of x_i Fy - y_i Fx with y = +t_w / 2 on the left.
-- f4-f7: ``R_r F_z`` is read as the rolling-resistance moment f_rr Fz R_e (DESIGN.md
+- f4-f7: ``R_r F_z`` is read as the rolling-resistance moment f_rr Fz R_e (docs/design.md
   section 4); Fz are the quasi-static loads from the measured ax, ay (ref. [37]).
 - f1 and h3: the aerodynamic drag (known from the parameters) is included, since the
   accelerometer measures specific force. The paper has no drag term.
@@ -47,7 +47,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jax4wis import dyc
+from jax4wis import models
 from jax4wis.params import VehicleParams
 
 N_X, N_Y, N_U = 15, 9, 8
@@ -84,10 +84,9 @@ class EKFConfig:
         """Covariances matched to the sensors instead of the paper's trial-and-error ones:
         R = the Table V case-1 noise variances (SI), Q as printed for the speeds, yaw
         rate and wheel speeds, and (100 N)^2 per step on every force (the printed 1 N^2
-        on Fx and 1e-3 N^2 on Fy let the forces move a few newtons per step).
-        Measured on 8 random 10 s scenarios at 100 Hz (noise-free, FL FR RL RR): Fx RMSE
-        195-202 -> 23-25 N; Fy 452/269/169/264 -> 598/383/249/204 N (the linear-tire
-        target dominates Fy, and ay is trusted less)."""
+        on Fx and 1e-3 N^2 on Fy let the forces move a few newtons per step). With them
+        Fx is tracked far more closely than with the printed set, Fy not (the linear-tire
+        target dominates Fy, and ay is trusted less; docs/estimators.md)."""
         from jax4wis import sensors
         std = measurement_vector(sensors.noise_spec("ekf", 1))
         q = PAPER_Q[:7] + (1e4,) * 8
@@ -146,36 +145,26 @@ def update(h: Callable, x, p, u, y, r_diag):
 
 
 # ---------------------------------------------------------------- vehicle model
-def _body_forces(fx, fy, delta):
-    c, s = jnp.cos(delta), jnp.sin(delta)
-    return fx * c - fy * s, fx * s + fy * c
-
-
-def _drag(params, vx):
-    return 0.5 * params.rho_air * params.cd_area * vx * jnp.abs(vx)
-
-
 def derivative(params: VehicleParams, cfg: EKFConfig, x, u, fz):
     """dx/dt (15,) of the EKF model; ``fz`` (4,) [N] loads for the rolling resistance."""
     vx, vy, r = x[0], x[1], x[2]
     fx, fy = x[7:11], x[11:15]
     delta, torque = u[:4], u[4:]
-    fxb, fyb = _body_forces(fx, fy, delta)
+    fxb, fyb = models.body_forces(fx, fy, delta)
     v = jnp.maximum(vx, cfg.v_min)
-    dvx = (jnp.sum(fxb) - _drag(params, vx)) / params.mass + vy * r
+    dvx = (jnp.sum(fxb) - models.drag_force(params, vx)) / params.mass + vy * r
     dvy = jnp.sum(fyb) / params.mass - vx * r
     dr = jnp.sum(params.wheel_x * fyb - params.wheel_y * fxb) / params.iz
     domega = (torque - params.r_eff * fx - params.f_rr * fz * params.r_eff) / params.iw
-    c = jnp.stack([params.cf, params.cf, params.cr, params.cr])
-    fy_target = c * (delta - (vy + params.wheel_x * r) / v)
+    fy_target = models.linear_lateral_forces(params, delta, v, vy, r)
     dfy = v / cfg.sigma * (fy_target - fy)
     return jnp.concatenate([jnp.stack([dvx, dvy, dr]), domega, jnp.zeros(4, x.dtype), dfy])
 
 
 def measurement(params: VehicleParams, x, u):
     """y (9,) = [vx, vy, ax, ay, r, omega x4] predicted from the state (eq. h*)."""
-    fxb, fyb = _body_forces(x[7:11], x[11:15], u[:4])
-    ax = (jnp.sum(fxb) - _drag(params, x[0])) / params.mass
+    fxb, fyb = models.body_forces(x[7:11], x[11:15], u[:4])
+    ax = (jnp.sum(fxb) - models.drag_force(params, x[0])) / params.mass
     ay = jnp.sum(fyb) / params.mass
     return jnp.concatenate([x[:2], jnp.stack([ax, ay, x[2]]), x[3:7]])
 
@@ -209,7 +198,7 @@ def step(params: VehicleParams, cfg: EKFConfig, st: State, y, u, dt) -> State:
     u = jnp.where(jnp.isfinite(u), jnp.asarray(u, dtype), st.u)
     ax = jnp.where(jnp.isfinite(y[2]), y[2], 0.0)
     ay = jnp.where(jnp.isfinite(y[3]), y[3], 0.0)
-    fz = dyc.quasi_static_loads(params, ax, ay)
+    fz = models.quasi_static_loads(params, ax, ay)
 
     def fd(x, uu):
         return x + dt * derivative(params, cfg, x, uu, fz)
@@ -239,85 +228,3 @@ def run(params: VehicleParams, cfg: EKFConfig, ys, us, dt):
 
     st, xs = jax.lax.scan(body, st0, (ys[1:], us[1:]))
     return st, jnp.concatenate([st0.x[None], xs], 0)
-
-
-_RUNS = {}
-
-
-def _batched_run(cfg: EKFConfig, dt: float, noise_case: int):
-    """A cached jitted ``(params, sensors (B, T, 13), inputs (B, T, 8), keys) -> forces``."""
-    k = (cfg, dt, noise_case)
-    if k not in _RUNS:
-        from jax4wis import sensors
-
-        def one(params, sens, us, key):
-            m = sensors.Sensors(*[sens[..., i] for i in range(9)], omega=sens[..., 9:13])
-            if noise_case:
-                m = sensors.add_noise(key, m, sensors.noise_spec("ekf", noise_case))
-            xs = run(params, cfg, measurement_vector(m), us, dt)[1]
-            return xs[:, 7:15]
-        _RUNS[k] = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
-    return _RUNS[k]
-
-
-def evaluate(params: VehicleParams, cfg: EKFConfig, data_dir, scenarios=None, noise_case=0,
-             seed=0, batch=64) -> dict:
-    """Per-wheel force RMSE (eq. 57) of the EKF over whole records of a data set
-    (``jax4wis generate``), each filtered from its first sample with the actual steer
-    angles and motor torques as inputs; optional Table V noise (case 1 or 2), keyed by
-    ``seed`` and the scenario position.
-
-    Returns ``{"rmse_fx_N": {FL..RR}, "rmse_fy_N": {...}, "scenarios": n, "samples": T}``.
-    """
-    import json
-    import os
-
-    import numpy as np
-
-    from jax4wis import datagen, sensors
-    from jax4wis.params import WHEELS
-
-    with open(os.path.join(data_dir, "metadata.json")) as f:
-        meta = json.load(f)
-    if list(meta["channels"]["sensors"]) != list(sensors.CHANNELS):
-        raise ValueError(f"{data_dir}: sensor channels {meta['channels']['sensors']} are not "
-                         f"{list(sensors.CHANNELS)}")
-    rows = [(sh["name"], r) for sh in meta["shards"] for r in range(sh["scenarios"])]
-    scenarios = list(range(len(rows))) if scenarios is None else [int(s) for s in scenarios]
-    bad = [s for s in scenarios if not 0 <= s < len(rows)]
-    if not scenarios or bad:
-        raise ValueError(f"evaluate: scenario positions must be in 0..{len(rows) - 1}, "
-                         f"got {bad or 'none'}")
-    dt = 1.0 / float(meta["rate_hz"])
-    fn = _batched_run(cfg, dt, int(noise_case))
-    truth_cols = list(datagen.GROUPS["truth"])
-    u_idx = [truth_cols.index(f"steer_{w}") for w in WHEELS] + [
-        truth_cols.index(f"torque_{w}") for w in WHEELS]
-    arrays = {}
-
-    def load(name, group):
-        if (name, group) not in arrays:
-            arrays[name, group] = np.load(os.path.join(data_dir, f"{name}.{group}.npy"),
-                                          mmap_mode="r")
-        return arrays[name, group]
-
-    se = np.zeros(8)
-    count = 0
-    root = jax.random.key(seed)
-    for b0 in range(0, len(scenarios), batch):
-        sel = scenarios[b0:b0 + batch]
-        pad = sel + [sel[-1]] * (batch - len(sel)) if len(scenarios) > batch else sel
-        sens = np.stack([load(rows[i][0], "sensors")[rows[i][1]] for i in pad])
-        us = np.stack([load(rows[i][0], "truth")[rows[i][1]][:, u_idx] for i in pad])
-        f_true = np.stack([load(rows[i][0], "forces")[rows[i][1]] for i in pad])
-        keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(pad))
-        f_hat = np.asarray(fn(params, jnp.asarray(sens), jnp.asarray(us), keys), np.float64)
-        n = len(sel)
-        if not np.isfinite(f_hat[:n]).all():
-            raise FloatingPointError("EKF estimates went non-finite")
-        se += ((f_hat[:n] - f_true[:n]) ** 2).sum(axis=(0, 1))
-        count += n * f_true.shape[1]
-    rmse = np.sqrt(se / count)
-    return {"rmse_fx_N": {w: float(v) for w, v in zip(WHEELS, rmse[:4])},
-            "rmse_fy_N": {w: float(v) for w, v in zip(WHEELS, rmse[4:])},
-            "scenarios": len(scenarios), "samples": int(f_true.shape[1])}

@@ -1,11 +1,10 @@
 """Split the host CPU into several XLA devices, so data-parallel code uses every core.
 
 XLA:CPU runs one computation on one device, and the small matrix products of an LSTM's
-time steps do not spread over threads (measured: our training step at 1 and 2 XLA
-threads runs at the same speed). With the CPU split into one XLA device per core,
+time steps do not spread over threads. With the CPU split into one XLA device per core,
 ``training.train`` shards each mini-batch over them (``training.batch_placement``), and
-the devices run their halves at once: 1.8x the sequences per second on this 2-core CPU
-(``bench/lstm.py``).
+the devices run their halves at once, which raises the sequences per second
+(docs/performance.md).
 
 The split must be asked for before JAX's first computation in the process (XLA reads its
 flags once); ``jax4wis train``, ``tune`` and ``reproduce`` do it (``--host-devices``). It changes

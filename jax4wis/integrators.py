@@ -21,12 +21,10 @@ def rk4(f, dt, unroll: bool = False):
 
     By default the four stages are one loop (``lax.fori_loop``) over a single call of
     ``f``, as diffrax's Runge-Kutta solvers scan over their stages: ``f`` then appears
-    once in the compiled program instead of four times. For the truth plant that cuts
-    one control step's program from 302k to 107k characters of StableHLO and its XLA
-    compile from 4.0 s to 0.9 s, and a closed loop's from 12 s to 7 s; it also runs
-    faster (batch 4096: 0.94-0.99e6 against 0.77e6 plant steps per second; 2 CPU cores,
-    ``bench/plant.py``). ``unroll=True`` writes the four calls out; the two differ by
-    rounding only (the stage sums are accumulated in another order).
+    once in the compiled program instead of four times, so the program is smaller,
+    compiles faster and runs faster (docs/performance.md). ``unroll=True`` writes the
+    four calls out; the two differ by rounding only (the stage sums are accumulated in
+    another order).
     """
     if unroll:
         def step(x, *args):

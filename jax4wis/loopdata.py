@@ -8,9 +8,10 @@ condition. This module runs the closed loop with oracle forces over random paper
 scenes and records the same groups as ``datagen`` (sensors, inputs, forces, truth) at the
 control rate, so ``training.train`` and ``lstm`` take it unchanged.
 
-Each scenario draws: low-patch friction 0.1-0.85 (full width), patch start 20-120 m and
-length 20-80 m, speed 60-100 km/h, obstacle centre 40-100 m, and MPC weights Q in 1-50
-and R in 1-1000 (log-uniform, between the tuned and the paper's), so the data includes
+Each scenario draws its scene over ``scenarios.LOOP_DATA`` (low-patch friction 0.1-0.85,
+full width, patch start 20-120 m and length 20-80 m, speed 60-100 km/h, obstacle centre
+40-100 m) and MPC weights Q in 1-50 and R in 1-1000 (log-uniform, between the tuned
+and the paper's), so the data includes
 both smooth and aggressive steering, and runs that lose the car. Controllers cycle over
 ``controllers`` chunk by chunk. Row k is the reading at the start of control step k+1,
 i.e. after step k, with the command of step k in ``inputs`` (``datagen``'s convention).
@@ -25,24 +26,27 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import apf, closed_loop, datagen, dyc, mpc, sensors, units, vehicle
-from jax4wis.params import RoadParams, VehicleParams
+from jax4wis import closed_loop, datagen, dyc, mpc, scenarios, sensors, vehicle
+from jax4wis.params import VehicleParams
 
 RATE_HZ = 100.0  # the loop's control rate
 
 
-def sample(key):
-    """(Scenario, MPCWeights) of one random scene (vmap over keys)."""
-    ks = jax.random.split(key, 7)
-    u = lambda k, lo, hi: jax.random.uniform(k, (), minval=lo, maxval=hi)  # noqa: E731
-    x0 = u(ks[1], 20.0, 120.0)
-    scen = closed_loop.Scenario(
-        road=RoadParams.patch(0.85, u(ks[0], 0.1, 0.85), x0, x0 + u(ks[2], 20.0, 80.0)),
-        scene=apf.Scene(obstacle_x=u(ks[3], 40.0, 100.0)),
-        speed=u(ks[4], units.kmh(60.0), units.kmh(100.0)))
-    q = jnp.exp(u(ks[5], 0.0, jnp.log(50.0)))
-    w = mpc.MPCWeights(q_phi=q, q_y=q, r=jnp.exp(u(ks[6], 0.0, jnp.log(1000.0))))
-    return scen, w
+#: the random streams of the scenes (``scenarios.sample``) and of the MPC weights
+SCENE_STREAM, WEIGHT_STREAM = 5, 6
+
+
+def sample(n: int, seed: int):
+    """(scene specs, MPC weight specs) of ``n`` random runs (host side, seeded; run i is
+    the same whatever ``n``): the scenes over ``scenarios.LOOP_DATA``, the weights Q
+    (``q_phi`` = ``q_y``) in 1-50 and R in 1-1000, log-uniform."""
+    specs = scenarios.sample(scenarios.LOOP_DATA, n, seed, SCENE_STREAM)
+    rng = np.random.default_rng([seed, WEIGHT_STREAM])
+    weights = []
+    for _ in range(n):
+        q = float(np.exp(rng.uniform(0.0, np.log(50.0))))
+        weights.append({"q": q, "r": float(np.exp(rng.uniform(0.0, np.log(1000.0))))})
+    return specs, weights
 
 
 _FNS = {}
@@ -57,9 +61,7 @@ def _batch_fn(controller, n_steps):
                                  dyc=dyc.DYCConfig(mu_mode="oracle"))
     zero4 = jnp.zeros(4)
 
-    def one(k):
-        scen, w = sample(k)
-
+    def one(scen, w):
         def body(c, _):
             c, log = closed_loop.step(params, w, scen, c, cfg)
             s1 = c.plant
@@ -71,7 +73,7 @@ def _batch_fn(controller, n_steps):
             return c, row
         _, rows = jax.lax.scan(body, closed_loop.init(params, scen, cfg), None,
                                length=n_steps)
-        return scen, w, rows
+        return rows
     _FNS[key] = jax.jit(jax.vmap(one))
     return _FNS[key]
 
@@ -101,15 +103,19 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
     if n_steps < 1:
         raise ValueError(f"seconds: {seconds} s gives no sample at {RATE_HZ:g} Hz")
     chunk = max(1, min(chunk, n_scenarios))
-    root = jax.random.key(seed)
+    specs, wspecs = sample(n_scenarios, seed)
     shards, dropped, table, n_written = [], [], None, 0
     bar = tqdm(total=n_scenarios, desc="generate (closed loop)", unit="scen",
                disable=not progress)
     for ci, c0 in enumerate(range(0, n_scenarios, chunk)):
         controller = controllers[ci % len(controllers)]
         idx = np.arange(c0, c0 + chunk)
-        keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(idx % n_scenarios))
-        scen, w, logs = _batch_fn(controller, n_steps)(keys)
+        # a short last chunk is padded with runs from the start (one compiled shape)
+        scen = scenarios.batch([specs[i] for i in idx % n_scenarios])
+        w = jax.tree.map(lambda *v: jnp.asarray(v, jnp.float32), *[mpc.MPCWeights(
+            q_phi=wspecs[i]["q"], q_y=wspecs[i]["q"], r=wspecs[i]["r"])
+            for i in idx % n_scenarios])
+        logs = _batch_fn(controller, n_steps)(scen, w)
         logs = {k: np.asarray(v, np.float32) for k, v in logs.items()}
         real = idx < n_scenarios
         ok = datagen.finite_rows(logs) & real
@@ -123,13 +129,14 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
         bar.update(int(real.sum()))
     bar.close()
     meta = {
-        "schema_version": datagen.SCHEMA_VERSION, "source": "closed-loop",
+        "schema_version": sensors.SCHEMA_VERSION, "source": "closed-loop",
         "controllers": list(controllers), "estimator": "oracle",
         "seed": int(seed), "seconds": float(seconds), "rate_hz": RATE_HZ,
         "plant_dt_s": closed_loop.LoopConfig().plant.dt, "samples_per_scenario": n_steps,
         "scenarios_requested": int(n_scenarios), "scenarios_written": n_written,
         "scenarios_dropped_nonfinite": len(dropped), "dropped": dropped,
-        "channels": {g: list(c) for g, c in datagen.GROUPS.items()},
+        "channels": {g: list(c) for g, c in sensors.GROUPS.items()},
+        "ranges": scenarios.LOOP_DATA.to_json(),
         "shards": shards, "params": datagen._params_json(VehicleParams()), "scenarios": table,
     }
     with open(os.path.join(out_dir, "metadata.json"), "w") as f:

@@ -25,12 +25,9 @@ recomputes one chunk at a time (residuals in buffers of one chunk, reused), runs
 scan that carries only (dh, dc), and forms each chunk's weight gradient as one matmul.
 ``lstm_sequence_reference`` is a plain ``lax.scan`` of :func:`lstm_cell`, differentiated by
 JAX, kept as the reference the tests compare against (and the forward path of inference).
-On this shared 2-core CPU a training step's cost was dominated by writing fresh memory
-(page faults on XLA's ~135 MB temporary buffer, mostly per-step residuals); the chunked
-recompute cuts that to ~17 MB, and loss + gradient on one XLA thread from 156 to 113 ms
-(hidden 64, 2 layers, batch 32, 500 steps, interleaved runs). Single-thread PyTorch was
-still faster in ``bench/lstm.py``. Tried and dropped (no gain here): a wavefront scan of
-both layers, scan unrolling, dx inside the reverse scan.
+The chunked recompute is there because on XLA:CPU writing fresh memory for the per-step
+residuals (page faults) dominated a training step's cost; it shrinks XLA's temporary
+buffer and so the step time (docs/performance.md, which also lists what did not help).
 
 In the closed loop the estimator runs one step per control period (:func:`step`), the carry
 kept in the loop state; the loop's rate must equal ``LSTMConfig.rate_hz``.
@@ -42,7 +39,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import shutil
 from typing import Any
 
 import flax.linen as nn
@@ -51,7 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
 
-from jax4wis import datagen, fsutil, sensors
+from jax4wis import rundir, sensors
+from jax4wis.params import PlantConfig
 
 #: the estimator shipped in the package (see its README.md)
 DEFAULT_WEIGHTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "weights", "lstm")
@@ -64,7 +61,7 @@ _STD_FLOOR = 1e-6  # [SI] a channel whose std is below this carries no informati
 
 
 def _all_channels():
-    return tuple(c for names in datagen.GROUPS.values() for c in names)
+    return tuple(c for names in sensors.GROUPS.values() for c in names)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,8 +70,8 @@ class LSTMConfig:
 
     Attributes:
       input_channels: data-set channel names fed to the network (default the paper's five
-        IMU signals, Table VI); any names of ``datagen.GROUPS`` except targets.
-      target_channels: channels estimated (default ``datagen.GROUPS["forces"]``:
+        IMU signals, Table VI); any names of ``sensors.GROUPS`` except targets.
+      target_channels: channels estimated (default ``sensors.GROUPS["forces"]``:
         fx_FL..fx_RR, fy_FL..fy_RR [N], wheel frame).
       hidden: H, LSTM units per layer.
       layers: L, stacked LSTM layers.
@@ -82,7 +79,7 @@ class LSTMConfig:
         (the closed loop runs at 100 Hz); must divide the plant's 1 kHz.
     """
     input_channels: tuple[str, ...] = sensors.IMU_CHANNELS
-    target_channels: tuple[str, ...] = datagen.GROUPS["forces"]
+    target_channels: tuple[str, ...] = sensors.GROUPS["forces"]
     hidden: int = 64
     layers: int = 2
     rate_hz: float = 100.0
@@ -110,7 +107,7 @@ class LSTMConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
             object.__setattr__(self, name, int(v))
-        datagen.config_for_rate(self.rate_hz)  # raises ValueError if 1 kHz / rate is no integer
+        PlantConfig.at_rate(self.rate_hz)  # raises ValueError if 1 kHz / rate is no integer
         object.__setattr__(self, "rate_hz", float(self.rate_hz))
 
     @property
@@ -155,7 +152,7 @@ def lstm_sequence_reference(wi, wh, b, carry, xs):
 
 
 _CHUNK = 25  # [steps] backward recompute chunk (see lstm_sequence)
-_UNROLL = 1  # scan steps per loop iteration in the backward's scans (2: same; 5: slower)
+_UNROLL = 1  # scan steps per loop iteration in the backward's scans (unrolling: no gain)
 
 
 def _acts(z, hid):
@@ -473,22 +470,6 @@ def predict(est: Estimator, xs_raw, carry=None, custom_vjp=True):
 # ---------------------------------------------------------------------------------------
 # Checkpoints
 
-def write_folder(path, files: dict):
-    """Write ``{name: bytes}`` as the folder ``path``, atomically: into a temporary sibling,
-    which replaces ``path`` only when every file is written and synced."""
-    tmp = fsutil.temp_sibling(path)
-    try:
-        for name, data in files.items():
-            with open(os.path.join(tmp, name), "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-        fsutil.replace_folder(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
 def _to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
@@ -508,7 +489,7 @@ def save(path, est: Estimator, extra: dict | None = None):
         text = json.dumps(meta, indent=1, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError) as e:
         raise ValueError(f"extra: must be JSON-serialisable and finite: {e}") from None
-    write_folder(path, {_WEIGHTS: blob, _CONFIG: text.encode()})
+    rundir.write_folder(path, {_WEIGHTS: blob, _CONFIG: text.encode()})
 
 
 def _shapes(tree):

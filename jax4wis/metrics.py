@@ -1,4 +1,4 @@
-"""Closed-loop metrics from a stacked Log (NumPy, host side; DESIGN.md section 7).
+"""Closed-loop metrics from a stacked Log (NumPy, host side; docs/design.md section 7).
 
 Key names carry their units. Geometry simplifications (stated here, once): the car is a
 4.9 m x 1.85 m box around O and the obstacle an axis-aligned box; their clearance

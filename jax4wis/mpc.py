@@ -9,7 +9,7 @@ longitudinal forces Fx_i held over the horizon:
     m (d vx/dt - vy r) = sum Fx_b,   m (d vy/dt + vx r) = sum Fy_b
     Iz dr/dt = sum (x_i Fy_b,i - y_i Fx_b,i),   d phi/dt = r,   dY/dt = vx sin phi + vy cos phi
 
-Choices where the paper is silent or simplified (DESIGN.md section 4): the Y rate is
+Choices where the paper is silent or simplified (docs/design.md section 4): the Y rate is
 the exact eq. 12 form, not eq. 24's f5 = x2; the slip angles use the state vy, whose
 value at the linearisation point is the estimator's v_hat_y; moment arms come from the
 wheel positions; and the linearisation keeps its affine term
@@ -32,10 +32,13 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from jax4wis import qp, units
+from jax4wis import models, qp, units
 from jax4wis.params import VehicleParams
 
 NX, NU, NY = 5, 4, 2
+#: the MPC's QP settings: tolerance 1e-3 (with polishing the first move is within 1e-3
+#: deg of OSQP's), at most 300 iterations, and rho 10 for the stage with soft rows
+MPC_QP = qp.QPSettings(tol=1e-3, maxiter=300, rho=0.1, rho_soft=10.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,13 +53,7 @@ class MPCConfig:
       slack_weight: soft-output penalty w_s d^2 on a violation d, w_s = slack_weight x
         P's mean diagonal.
       steer_mask: which wheels the MPC steers (FWS: (1, 1, 0, 0)).
-      qp_tol, qp_maxiter, qp_phases: ADMM tolerance, iteration cap and rho-update
-        points on the equilibrated QP (``qp.solve``); qp_rho, qp_rho_soft: its initial
-        step size without and with the soft output rows (``solve``); qp_compact: under
-        vmap (a batch of scenarios) solve with ``qp.solve_batch``, which works on the
-        constrained problems only, compacted into chunks (``qp.solve_compacting``;
-        4x faster on a batch of QPs, but in the closed loop at batch 1024 no faster
-        than the default ``vmap(qp.solve)``, measured).
+      qp: how its QP is solved (``qp.QPSettings``; default ``MPC_QP``).
     """
 
     dt: float = 0.01
@@ -68,17 +65,12 @@ class MPCConfig:
     y_max: float = 5.0
     slack_weight: float = 100.0
     steer_mask: tuple = (1.0, 1.0, 1.0, 1.0)
-    qp_tol: float = 1e-3   # with polishing: first move within 1e-3 deg of OSQP (bench/mpc.py)
-    qp_maxiter: int = 300     # measured: at most 100 iterations without soft rows (bench/mpc.py)
-    qp_phases: tuple = ()
-    qp_rho: float = 0.1
-    qp_rho_soft: float = 10.0  # stage with soft rows: at 0.1 ADMM stalled there (tests)
-    qp_compact: bool = False   # True: no faster in the loop, measured (bench/README.md)
+    qp: qp.QPSettings = MPC_QP
 
     def __post_init__(self):
         if not 0 < self.n_ctrl <= self.n_pred:
             raise ValueError(f"need 0 < Nu <= Np, got Nu={self.n_ctrl}, Np={self.n_pred}")
-        for name in ("dt", "u_max", "du_max", "phi_max", "y_max", "slack_weight", "qp_tol"):
+        for name in ("dt", "u_max", "du_max", "phi_max", "y_max", "slack_weight"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if len(self.steer_mask) != 4:
@@ -114,11 +106,8 @@ def model(params: VehicleParams, x, u, fx_hat):
     vx, vy, r, phi, _ = x[0], x[1], x[2], x[3], x[4]
     vxs = jnp.maximum(vx, 1.0)
     xw, yw = params.wheel_x, params.wheel_y
-    c = jnp.stack([params.cf, params.cf, params.cr, params.cr])
-    fy = c * (u - (vy + xw * r) / vxs)
-    cu, su = jnp.cos(u), jnp.sin(u)
-    fxb = fx_hat * cu - fy * su
-    fyb = fx_hat * su + fy * cu
+    fy = models.linear_lateral_forces(params, u, vxs, vy, r)
+    fxb, fyb = models.body_forces(fx_hat, fy, u)
     return jnp.stack([
         jnp.sum(fxb) / params.mass + vy * r,
         jnp.sum(fyb) / params.mass - vx * r,
@@ -219,17 +208,14 @@ def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None, maxiter=Non
     """The MPC QP with its soft output rows. Returns (QPResult, soft_active: an output
     row lies outside its bound at the solution, i.e. the slack was used).
 
-    ``qp.solve`` takes the hard rows first (their matrix is shared by a batch: about 3x
-    cheaper per iteration) and adds the soft rows warm-started from that solution, so a
+    ``qp.solve`` takes the hard rows first (their matrix is shared by a batch, which makes
+    an iteration cheaper) and adds the soft rows warm-started from that solution, so a
     batch iterates with them only as long as its slowest problem that needs the slack.
     """
     # the solution is differentiable with respect to the QP data (weights, state,
     # reference) by implicit differentiation (``qp.solve_implicit``)
     res = qp.solve_implicit(p, q, a, lo, hi, x_scale=x_scale, warm=warm, soft=soft,
-                   tol=cfg.qp_tol,
-                   maxiter=cfg.qp_maxiter if maxiter is None else maxiter,
-                   phases=cfg.qp_phases, rho=cfg.qp_rho,
-                   rho_soft=cfg.qp_rho_soft, compact=cfg.qp_compact)
+                            settings=cfg.qp, maxiter=maxiter)
     y = soft.S @ res.z
     scale = jnp.maximum(jnp.abs(soft.us - soft.ls), 1.0)
     active = jnp.any((y < soft.ls - 1e-6 * scale) | (y > soft.us + 1e-6 * scale))
@@ -261,7 +247,7 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
     f_mat, h_mat, e_vec = condense(*augment(ad, bd, d), cfg.n_pred, cfg.n_ctrl)
     xa0 = jnp.concatenate([x0, u_prev])
     p, q, am, lo, hi, xs, soft = build_qp(cfg, w, f_mat, h_mat, e_vec, xa0, ref, u_prev)
-    maxiter = None if active is None else jnp.where(active, cfg.qp_maxiter, 0)
+    maxiter = None if active is None else jnp.where(active, cfg.qp.maxiter, 0)
     res, soft_active = solve(cfg, p, q, am, lo, hi, xs, soft, warm, maxiter)
     u = jnp.where(res.status == qp.SOLVED, u_prev + res.z[:NU], u_prev)
     return u, res, soft_active

@@ -1,7 +1,7 @@
 """Vehicle, tire and plant parameters as validated pytrees.
 
 Table I of Lim et al. (D-class sedan) plus the extras the truth plant needs
-(DESIGN.md section 3). Values absent from Table I are documented D-class-sedan
+(docs/design.md section 3). Values absent from Table I are documented D-class-sedan
 values; the reason for each is in the comment beside it.
 
 Every numeric field is a pytree leaf (so it can be vmapped or differentiated);
@@ -262,6 +262,9 @@ class VehicleParams:
         return 2.0 * self.ride_damping * om * jnp.stack([ms_f, ms_f, ms_r, ms_r], axis=-1)
 
 
+MU_NOMINAL = 0.85  # [-] the dry road of the paper's scene, outside its low-friction patch
+
+
 @struct.dataclass
 class RoadParams:
     """Flat road with friction mu(X, Y): a base value and K rectangular patches.
@@ -315,6 +318,9 @@ class RoadParams:
                           edge=a(edge)[0])
 
 
+PLANT_RATE_HZ = 1000  # [Hz] the truth plant's RK4 rate
+
+
 @dataclasses.dataclass(frozen=True)
 class PlantConfig:
     """Static integration settings (hashable: a jit static argument).
@@ -336,6 +342,15 @@ class PlantConfig:
     @property
     def control_dt(self):
         return self.dt * self.n_sub
+
+    @classmethod
+    def at_rate(cls, rate_hz) -> "PlantConfig":
+        """Plant at 1 kHz, holding commands (and logging) at ``rate_hz``, a divisor of
+        1000."""
+        n_sub = PLANT_RATE_HZ / rate_hz if rate_hz > 0 else 0
+        if rate_hz <= 0 or abs(n_sub - round(n_sub)) > 1e-9 or round(n_sub) < 1:
+            raise ValueError(f"rate must divide the plant's {PLANT_RATE_HZ} Hz, got {rate_hz} Hz")
+        return cls(dt=1.0 / PLANT_RATE_HZ, n_sub=int(round(n_sub)))
 
 
 def axes_like(tree, default=None, **fields):

@@ -14,18 +14,18 @@ in this module. Two methods:
   by OSQP's rule after the iteration counts in ``phases``. Residuals are checked every
   ``check_every`` iterations. A soft row's z-update is the proximal map of its penalty,
   so soft output bounds need no slack variables (the slack form stalled BoxOSQP, below).
-* ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. Measured
-  here (bench/mpc.py, 1024 MPC QPs): 393-499 us per QP against 60-66 for "admm", with
-  some 600-1000x the first-move error; its CG solve of the KKT system in every iteration, and
-  under vmap its step-size ``cond`` computing both branches, cost the time; with tight
-  bounds some MPC QPs never meet its absolute stopping rule (tests). jaxopt is
-  unmaintained; the design card's "solved with jaxopt" is kept as this option, not as
-  the default (see bench/README.md).
+* ``"boxosqp"``: jaxopt's ``BoxOSQP`` (hard rows only), kept for comparison. It is
+  several times slower than "admm" and less accurate: its CG solve of the KKT system in
+  every iteration, and under vmap its step-size ``cond`` computing both branches, cost
+  the time; with tight bounds some MPC QPs never meet its absolute stopping rule
+  (tests). jaxopt is unmaintained; the design card's "solved with jaxopt" is kept as
+  this option, not as the default (docs/performance.md).
 
 The last ADMM point is polished (OSQP's polishing, repeated as a primal-dual
 active-set method): the active set is guessed, the equality-constrained problem solved,
 and the result kept only if it passes the KKT checks, which also certifies it when ADMM
-itself has not met ``tol``. Measured: first move within 1e-6 deg of OSQP at 1e-10.
+itself has not met ``tol``. The tests hold the first move within 1e-3 deg of OSQP solved
+to 1e-10 (docs/performance.md).
 
 ``solve_implicit`` is ``solve`` with a gradient: the solution is differentiated
 implicitly through its KKT conditions (``jaxopt.implicit_diff.custom_root``), not
@@ -44,6 +44,7 @@ problems, compacted into chunks, and runs ADMM long only for the few that need i
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -54,6 +55,51 @@ MAX_ITER = 2   # did not converge within maxiter
 METHODS = ("admm", "boxosqp")
 _FAR = 1e3     # bound standing in for +-inf in BoxOSQP's equilibrated problem
 _POLISH_TOL = 1e-5  # primal and dual consistency of a polished point (equilibrated units)
+
+
+@dataclasses.dataclass(frozen=True)
+class QPSettings:
+    """How a QP is solved (static: a jit argument by value). Attributes:
+      method: "admm" or "boxosqp" (module docstring).
+      tol: absolute and relative tolerance on the equilibrated residuals.
+      maxiter: iteration cap (a call may lower it per problem with its ``maxiter``).
+      feas_tol: row tolerance (equilibrated rows have unit norm) for accepting the
+        unconstrained minimiser.
+      check_every, rho, phases: ADMM residual-check period, initial step size, and the
+        iteration counts after which rho adapts (OSQP's rule).
+      rho_soft: initial step size of the stage with soft rows (None: ``rho``).
+      polish, polish_rounds: refine the ADMM point on its active set (OSQP's polishing),
+        with this many active-set rounds.
+      first_iters, chunk, tail_chunk: ``solve_batch``'s short first run and its chunk
+        sizes.
+      compact: ``solve_implicit`` solves with ``solve_compacting`` (under vmap,
+        ``solve_batch``).
+    """
+
+    method: str = "admm"
+    tol: float = 1e-4
+    maxiter: int = 1000
+    feas_tol: float = 1e-6
+    check_every: int = 10
+    rho: float = 0.1
+    phases: tuple = ()
+    rho_soft: float | None = None
+    polish: bool = True
+    polish_rounds: int = 2
+    first_iters: int = 20
+    chunk: int = 256
+    tail_chunk: int = 32
+    compact: bool = False
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method: one of {METHODS}, got {self.method!r}")
+        if not self.tol > 0 or self.maxiter < 0 or self.check_every < 1:
+            raise ValueError(f"need tol > 0, maxiter >= 0 and check_every >= 1; got "
+                             f"{self.tol}, {self.maxiter}, {self.check_every}")
+
+    def replace(self, **changes) -> "QPSettings":
+        return dataclasses.replace(self, **changes)
 
 
 class QPResult(NamedTuple):
@@ -81,10 +127,9 @@ class Soft(NamedTuple):
 def spd_inverse(a):
     """Inverse of a small symmetric positive definite matrix by unrolled Gauss-Jordan.
 
-    No pivoting is needed for SPD matrices. Pure element-wise ops: measured faster under
-    vmap than LAPACK's batched calls for 16 x 16 on this CPU, and batched LAPACK calls
-    inside a vmapped while loop hung XLA:CPU at batch 256-1024 (jax 0.10.2; all worker
-    threads idle, main thread waiting).
+    No pivoting is needed for SPD matrices. Pure element-wise ops: faster under vmap than
+    LAPACK's batched calls for 16 x 16 on XLA:CPU, and batched LAPACK calls inside a
+    vmapped while loop hung XLA:CPU (jax 0.10.2; docs/performance.md).
     """
     n = a.shape[-1]
     m = jnp.concatenate([a, jnp.eye(n, dtype=a.dtype)], axis=-1)
@@ -277,7 +322,7 @@ def _polish(Pw, qw, rows, x, z, y, tol, rounds=2, rho_p=1e4, delta=1e-7, n_refin
 def _boxosqp(Pw, qw, Aw, lw, uw, w0, y0, tol, maxiter):
     from jaxopt import BoxOSQP
 
-    # "cg" measured 3.3x faster than "lu" under vmap for these 16-variable QPs
+    # "cg" is faster than "lu" under vmap for these 16-variable QPs (docs/performance.md)
     solver = BoxOSQP(tol=tol, maxiter=maxiter, eq_qp_solve="cg",
                      check_primal_dual_infeasability=False, jit=True)
     lw, uw = jnp.maximum(lw, -_FAR), jnp.minimum(uw, _FAR)  # its residuals misbehave with inf
@@ -287,9 +332,8 @@ def _boxosqp(Pw, qw, Aw, lw, uw, w0, y0, tol, maxiter):
     return sol.primal[0], sol.dual_eq, state.status, state.iter_num
 
 
-def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1000,
-          feas_tol=1e-6, method="admm", check_every=10, rho=0.1, phases=(), polish=True,
-          polish_rounds=2, rho_soft=None):
+def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, settings=QPSettings(),
+          maxiter=None):
     """Solve one dense QP (vmap for a batch).
 
     Args:
@@ -302,28 +346,23 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
       soft: optional ``Soft`` rows ("admm" only). The problem is then solved in two
         stages, hard rows only and then all rows warm-started from that solution
         (``iterations`` counts both).
-      tol: absolute and relative tolerance on the equilibrated residuals.
-      maxiter: iteration cap.
-      feas_tol: row tolerance (equilibrated rows have unit norm) for accepting the
-        unconstrained minimiser.
-      method: "admm" or "boxosqp" (module docstring).
-      check_every, rho, phases: ADMM residual-check period, initial step size, and the
-        iteration counts after which rho adapts (OSQP's rule).
-      rho_soft: initial step size of the stage with soft rows (default ``rho``).
-      polish, polish_rounds: refine the ADMM point on its active set (OSQP's polishing),
-        with this many active-set rounds.
+      settings: QPSettings.
+      maxiter: optional iteration cap of this problem (may be traced, e.g. 0 for a
+        problem that needs no work); default ``settings.maxiter``.
     Returns:
       QPResult.
     """
-    if method not in METHODS:
-        raise ValueError(f"method: one of {METHODS}, got {method!r}")
-    if soft is not None and method != "admm":
+    st = settings
+    maxiter = st.maxiter if maxiter is None else maxiter
+    if soft is not None and st.method != "admm":
         raise ValueError("soft rows need method='admm'")
-    pr = _prepare(P, q, A, l, u, x_scale, warm, soft, feas_tol)
-    if method == "admm":
+    pr = _prepare(P, q, A, l, u, x_scale, warm, soft, st.feas_tol)
+    rho, rho_soft = st.rho, st.rho_soft
+    if st.method == "admm":
         def stage(rows, w0, y0, exact, rho_):
-            w, dual, done, iters = _stage(pr.Pw, pr.qw, rows, w0, y0, tol, maxiter,
-                                          check_every, rho_, phases, polish, polish_rounds)
+            w, dual, done, iters = _stage(pr.Pw, pr.qw, rows, w0, y0, st.tol, maxiter,
+                                          st.check_every, rho_, st.phases, st.polish,
+                                          st.polish_rounds)
             return _or_exact(pr, exact, w, dual, done, iters)
 
         # hard rows first (their matrix may be shared by a batch); then, where there are
@@ -339,7 +378,7 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1
         Pw, qw, Aw, lw, uw = pr.Pw, pr.qw, pr.rows_h.A, pr.rows_h.l, pr.rows_h.u
 
         def run(_):
-            return _boxosqp(Pw, qw, Aw, lw, uw, pr.w0, pr.y0, tol, maxiter)
+            return _boxosqp(Pw, qw, Aw, lw, uw, pr.w0, pr.y0, st.tol, maxiter)
 
         def exact(_):
             return pr.w_unc, jnp.zeros_like(lw), jnp.asarray(SOLVED), jnp.asarray(0)
@@ -450,9 +489,8 @@ def _compacted(fn, need, data, init, chunk):
     return jax.lax.while_loop(lambda c: c[0] * chunk < count, body, (0, init))[1]
 
 
-def solve_batch(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, maxiter=1000,
-                feas_tol=1e-6, check_every=10, rho=0.1, phases=(), polish=True,
-                polish_rounds=2, rho_soft=None, first_iters=20, chunk=256, tail_chunk=32):
+def solve_batch(P, q, A, l, u, x_scale=None, warm=None, soft=None, settings=QPSettings(),
+                maxiter=None):
     """``solve`` (method "admm") for a batch, with the constrained problems compacted.
 
     Same problem and result as ``vmap(solve)``, but the batch axis is explicit: every
@@ -470,17 +508,24 @@ def solve_batch(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, max
     member has converged). A problem solved by polishing in step 1 is certified by the
     same KKT checks as in ``solve``; its iterate may differ from ``vmap(solve)``'s within
     ``tol``. A problem with ``maxiter`` 0 gets no work (SOLVED only where the
-    unconstrained minimiser is exact). Measured on 1024 MPC QPs (bench/mpc.py): about
-    4x faster than ``vmap(solve)`` at the same accuracy. Not differentiable itself:
+    unconstrained minimiser is exact). Faster than ``vmap(solve)`` on MPC batches at the
+    same accuracy (docs/performance.md). Not differentiable itself:
     ``solve_implicit(..., compact=True)`` is, and uses it under vmap.
     """
+    st = settings
+    if st.method != "admm":
+        raise ValueError("solve_batch: method 'admm' only")
+    tol, check_every, phases, polish, polish_rounds = (
+        st.tol, st.check_every, st.phases, st.polish, st.polish_rounds)
+    first_iters, chunk, tail_chunk = st.first_iters, st.chunk, st.tail_chunk
+    rho, rho_soft = st.rho, st.rho_soft
     b = q.shape[0]
     n = q.shape[-1]
     a_axis = None if A.ndim == 2 else 0
     xs = None if x_scale is None else jnp.broadcast_to(x_scale, (b, n))
-    maxiter = jnp.broadcast_to(jnp.asarray(maxiter), (b,))
+    maxiter = jnp.broadcast_to(jnp.asarray(st.maxiter if maxiter is None else maxiter), (b,))
     pr = jax.vmap(_prepare, in_axes=(0, 0, a_axis, 0, 0, 0, 0, 0, None))(
-        P, q, A, l, u, xs, warm, soft, feas_tol)
+        P, q, A, l, u, xs, warm, soft, st.feas_tol)
     Ah = pr.rows_h.A if a_axis == 0 else pr.rows_h.A[0]
     if a_axis is None:  # equilibrated rows of a shared A are equal: keep one copy
         pr = pr._replace(rows_h=pr.rows_h._replace(A=None),
@@ -522,25 +567,19 @@ def solve_batch(P, q, A, l, u, x_scale=None, warm=None, soft=None, tol=1e-4, max
                              jnp.where(done, SOLVED, MAX_ITER), iters)
 
 
-_BATCH_ONLY = ("first_iters", "chunk", "tail_chunk")
-
-
-def solve_compacting(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=1000,
-                     **kwargs):
+def solve_compacting(P, q, A, l, u, x_scale=None, warm=None, soft=None,
+                     settings=QPSettings(), maxiter=None):
     """``solve`` (method "admm") for one problem; under ``jax.vmap``, ``solve_batch``
     (``jax.custom_batching.custom_vmap``), so code written for one problem (the MPC
-    step) and vmapped over scenarios gets the compacted batch. ``kwargs``: those of
-    ``solve`` and of ``solve_batch`` (``first_iters``, ``chunk``, ``tail_chunk``)."""
-    one_kw = {k: v for k, v in kwargs.items() if k not in _BATCH_ONLY}
-    if one_kw.get("method", "admm") != "admm":
+    step) and vmapped over scenarios gets the compacted batch."""
+    if settings.method != "admm":
         raise ValueError("solve_compacting: method 'admm' only")
-    one_kw.pop("method", None)
-    batch_kw = {k: v for k, v in kwargs.items() if k != "method"}
+    maxiter = settings.maxiter if maxiter is None else maxiter
 
     @jax.custom_batching.custom_vmap
     def f(P, q, A, l, u, x_scale, warm, soft, maxiter):
-        return solve(P, q, A, l, u, x_scale=x_scale, warm=warm, soft=soft, maxiter=maxiter,
-                     **one_kw)
+        return solve(P, q, A, l, u, x_scale=x_scale, warm=warm, soft=soft, settings=settings,
+                     maxiter=maxiter)
 
     @f.def_vmap
     def rule(axis_size, in_batched, P, q, A, l, u, x_scale, warm, soft, maxiter):
@@ -551,7 +590,7 @@ def solve_compacting(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=
         flags = tuple(in_batched[i] for i in (0, 1, 3, 4, 5, 6, 7, 8))
         P, q, l, u, x_scale, warm, soft, maxiter = jax.tree.map(full, args, flags)
         res = solve_batch(P, q, A, l, u, x_scale=x_scale, warm=warm, soft=soft,
-                          maxiter=maxiter, **batch_kw)
+                          settings=settings, maxiter=maxiter)
         return res, jax.tree.map(lambda _: True, res)
 
     return f(P, q, A, l, u, x_scale, warm, soft, jnp.asarray(maxiter))
@@ -608,8 +647,8 @@ def _ridge_lu(matvec, b):
     return x[:n], x[n:]
 
 
-def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=1000,
-                   compact=False, **kwargs):
+def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, settings=QPSettings(),
+                   maxiter=None):
     """``solve``, differentiable: the returned ``z`` has gradients with respect to P, q,
     A, l, u and the soft rows' data by implicit differentiation of the KKT conditions
     (the block comment above); ``dual`` and the rest carry none. Same arguments and
@@ -618,8 +657,8 @@ def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=10
     on ``status != SOLVED`` (``mpc.step``) take no gradient from it. A soft row with a
     linear penalty (w1 > 0) held exactly at its bound is differentiated as if free
     (its subgradient is not part of the conditions): the MPC's soft rows have w1 = 0.
-    ``compact``: solve with ``solve_compacting`` (under vmap, ``solve_batch``); the
-    gradient is the same implicit one.
+    ``settings.compact``: solve with ``solve_compacting`` (under vmap, ``solve_batch``);
+    the gradient is the same implicit one.
     """
     from jaxopt.implicit_diff import custom_root
 
@@ -632,11 +671,13 @@ def solve_implicit(P, q, A, l, u, x_scale=None, warm=None, soft=None, maxiter=10
     lam_scale = c / rn    # equilibrated dual -> original units
 
     def forward(init, P, q, A, l, u, kappa, soft, x_scale, lam_scale, maxiter):
-        res = (solve_compacting if compact else solve)(
-            P, q, A, l, u, x_scale=x_scale, warm=init, soft=soft, maxiter=maxiter, **kwargs)
+        res = (solve_compacting if settings.compact else solve)(
+            P, q, A, l, u, x_scale=x_scale, warm=init, soft=soft, settings=settings,
+            maxiter=maxiter)
         lam = lam_scale * res.dual[:l.shape[0]]
         return (res.z, lam), res
 
     f = custom_root(_kkt_residual, has_aux=True, solve=_ridge_lu)(forward)
+    maxiter = settings.maxiter if maxiter is None else maxiter
     (z, _), res = f(warm, P, q, A, l, u, kappa, soft, xs, lam_scale, maxiter)
     return res._replace(z=z)

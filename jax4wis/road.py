@@ -8,7 +8,7 @@ from jax4wis.params import RoadParams
 def _step(d, edge):
     """Smooth unit step: 0 well below d = 0, 1 well above, transition length ``edge``.
 
-    (A clipped cubic smoothstep measured 2.4x slower for the whole plant on XLA:CPU.)"""
+    (tanh, not a clipped cubic smoothstep, which is slower on XLA:CPU.)"""
     return 0.5 * (1.0 + jnp.tanh(2.0 * d / edge))
 
 

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from jax4wis import units
+from jax4wis.params import WHEELS
 from jax4wis.vehicle import Outputs, VehicleState
 
 
@@ -41,6 +42,18 @@ CHANNELS = ("roll_rate", "pitch_rate", "yaw_rate", "roll", "yaw", "ax", "ay", "v
             "omega_FL", "omega_FR", "omega_RL", "omega_RR")
 #: the paper's LSTM inputs (Section II-C, Table VI)
 IMU_CHANNELS = ("roll_rate", "pitch_rate", "yaw_rate", "roll", "yaw")
+
+
+#: the data-set schema (``datagen``, ``loopdata``): each shard group's channel names, in
+#: column order; bump ``SCHEMA_VERSION`` when they change
+SCHEMA_VERSION = 1
+GROUPS = {
+    "sensors": CHANNELS,
+    "inputs": tuple(f"steer_cmd_{w}" for w in WHEELS) + tuple(f"torque_cmd_{w}" for w in WHEELS),
+    "forces": tuple(f"fx_{w}" for w in WHEELS) + tuple(f"fy_{w}" for w in WHEELS),
+    "truth": (tuple(f"fz_{w}" for w in WHEELS) + tuple(f"mu_{w}" for w in WHEELS)
+              + tuple(f"steer_{w}" for w in WHEELS) + tuple(f"torque_{w}" for w in WHEELS)),
+}
 
 
 def measure(s: VehicleState, out: Outputs) -> Sensors:

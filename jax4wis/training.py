@@ -7,7 +7,7 @@ The paper's eight hyperparameters are MATLAB's ``trainingOptions``; here they me
 - ``validation_frequency``: validate every this many iterations (mini-batch updates), and
   after the last one.
 - ``gradient_threshold``: clip the gradient to this global L2 norm (MATLAB's
-  ``GradientThresholdMethod="global-l2norm"``, as DESIGN.md section 6 fixes; MATLAB's
+  ``GradientThresholdMethod="global-l2norm"``, as docs/design.md section 6 fixes; MATLAB's
   default "l2norm" would clip each parameter tensor on its own).
 - ``initial_learning_rate``, ``drop_period`` [epochs], ``drop_factor``: piecewise-constant
   schedule ``lr = lr0 * drop_factor ** floor(epoch / drop_period)`` (epoch counted from 0).
@@ -54,7 +54,7 @@ import numpy as np
 import optax
 from flax import serialization
 
-from jax4wis import datagen, lstm, sensors
+from jax4wis import datagen, lstm, rundir, sensors
 from jax4wis.params import WHEELS
 
 _PAPER_RATE_HZ = 1000.0  # the paper's data: 1 kHz (Section II-C)
@@ -190,7 +190,7 @@ def batch_placement(batch):
     array's leading axis over the d devices, the second copies a pytree to all of them;
     both are the identity where d is 1. XLA partitions the compiled step by the inputs'
     shardings and sums the gradient across devices: the same update as on one device, to
-    float32 rounding (measured: the same losses to 6 digits)."""
+    float32 rounding (a test checks two devices against one)."""
     devs = jax.local_devices()
     d = max(k for k in range(1, len(devs) + 1) if batch % k == 0)
     if d == 1:
@@ -224,9 +224,9 @@ def _metadata(data_dir):
                          f"generation leaves none)")
     with open(p) as f:
         meta = json.load(f)
-    if meta.get("schema_version") != datagen.SCHEMA_VERSION:
+    if meta.get("schema_version") != sensors.SCHEMA_VERSION:
         raise ValueError(f"{p}: schema {meta.get('schema_version')}, expected "
-                         f"{datagen.SCHEMA_VERSION}")
+                         f"{sensors.SCHEMA_VERSION}")
     return meta
 
 
@@ -297,7 +297,7 @@ def evaluate(est: lstm.Estimator, data_dir, scenarios=None, batch=64, noise_case
       scenarios: scenario positions (0..written-1) to use; default all.
       batch: scenarios per compiled call.
       noise_case: 0 (none), 1 or 2: Table VI white Gaussian noise added to the inputs,
-        keyed by ``seed`` and the scenario position (as ``ekf.evaluate`` does for Table V).
+        keyed by ``seed`` and the scenario position (as ``evaluation.evaluate_ekf`` does for Table V).
       seed: noise seed.
     Returns:
       ``{"rmse_N": {channel: [N]}, "rmse_fx_N": {FL..RR: [N]}, "rmse_fy_N": {...},
@@ -340,13 +340,6 @@ def split_scenarios(n_scenarios, val_fraction, seed):
     return sorted(int(i) for i in perm[n_val:]), sorted(int(i) for i in perm[:n_val])
 
 
-def _json_write(path, obj):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
-
-
 def _data_identity(meta):
     return {k: meta[k] for k in ("seed", "rate_hz", "samples_per_scenario",
                                  "scenarios_written")}
@@ -354,7 +347,7 @@ def _data_identity(meta):
 
 def _save_state(out_dir, params, opt_state, norm, pos):
     blob = serialization.to_bytes({"params": params, "opt_state": opt_state, "norm": norm})
-    lstm.write_folder(os.path.join(out_dir, "state"),
+    rundir.write_folder(os.path.join(out_dir, "state"),
                       {"state.msgpack": blob,
                        "position.json": json.dumps(pos, indent=1, sort_keys=True).encode()})
 
@@ -375,16 +368,7 @@ def _load_state(out_dir, template):
 
 
 def _read_metrics(path, upto_iteration):
-    rows = []
-    if os.path.exists(path):
-        with open(path) as f:
-            for line in f:
-                line = line.strip()
-                if line:
-                    r = json.loads(line)
-                    if r["iteration"] <= upto_iteration:
-                        rows.append(r)
-    return rows
+    return [r for r in rundir.read_jsonl(path) if r["iteration"] <= upto_iteration]
 
 
 def _plot(out_dir, rows):
@@ -477,8 +461,9 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
                 os.remove(os.path.join(out_dir, name))
         for name in ("state", "best"):
             shutil.rmtree(os.path.join(out_dir, name), ignore_errors=True)
-    _json_write(cfg_path, ident)
-    _json_write(os.path.join(out_dir, "split.json"), {"train": train_sc, "val": val_sc})
+    rundir.write_json(cfg_path, ident, sort_keys=True)
+    rundir.write_json(os.path.join(out_dir, "split.json"), {"train": train_sc, "val": val_sc},
+                      sort_keys=True)
 
     key = jax.random.key(cfg.seed)
     if has_state:
@@ -498,8 +483,7 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
     place, replicate, n_devices = batch_placement(cfg.mini_batch_size)
     params, opt_state, norm = replicate((params, opt_state, norm))
     rows = _read_metrics(metrics_path, pos["iteration"])
-    with open(metrics_path, "w") as f:  # drop lines logged after the checkpoint
-        f.writelines(json.dumps(r, sort_keys=True) + "\n" for r in rows)
+    rundir.rewrite_jsonl(metrics_path, rows)  # drop lines logged after the checkpoint
 
     threshold = jnp.float32(cfg.gradient_threshold)
     t_start = time.perf_counter()
@@ -522,8 +506,7 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
                "train_loss": pos["loss_sum"] / max(pos["loss_count"], 1),
                "val_loss": val_loss, "val_rmse_N": val_rmse,
                "wall_s": round(elapsed(), 3)}
-        with open(metrics_path, "a") as f:
-            f.write(json.dumps(row, sort_keys=True) + "\n")
+        rundir.append_jsonl(metrics_path, row)
         rows.append(row)
         if pos["best_val_loss"] is None or val_loss < pos["best_val_loss"]:
             pos.update(best_val_loss=val_loss, best_val_rmse_N=val_rmse,
@@ -595,5 +578,5 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
     if rows:
         _plot(out_dir, rows)
     if stopped is None:
-        _json_write(summary_path, summary)
+        rundir.write_json(summary_path, summary, sort_keys=True)
     return summary

@@ -1,6 +1,6 @@
 """The 4WISD truth plant: f(params, road, state, command) -> d state / dt.
 
-Stands in for CarSim (DESIGN.md section 3). Degrees of freedom:
+Stands in for CarSim (docs/design.md section 3). Degrees of freedom:
 
 * planar motion of the car: X, Y, yaw psi; body-frame velocities vx, vy, yaw rate r;
 * roll phi and pitch theta of the sprung mass about ground-level axes, on corner
@@ -29,7 +29,7 @@ unrolled Cholesky. Without tires and dampers it conserves T + V exactly (a test
 checks this), so the coupling terms are consistent rather than copied.
 
 Forces: the tire forces (wheel frame) are rotated by delta_i into body axes; the
-yaw moment of wheel i is ``x_i Fy_b - y_i Fx_b`` (DESIGN.md section 1); drag acts
+yaw moment of wheel i is ``x_i Fy_b - y_i Fx_b`` (docs/design.md section 1); drag acts
 along x at O. Sums are taken in left/right pairs so a mirror-symmetric state gives
 exactly zero lateral force, yaw moment and roll moment.
 
@@ -127,7 +127,7 @@ def _materialize(x):
 
     XLA:CPU fuses an elementwise producer into each of its consumers, recomputing
     it there; for the trig and tire values, which feed dozens of consumers, that
-    meant 275 sines per RK4 step instead of about 24. A reduction is never fused
+    multiplied the sines per RK4 step (docs/performance.md). A reduction is never fused
     into its consumers, so summing over a size-2 axis materialises the value.
     (``lax.optimization_barrier`` is removed by XLA:CPU before fusion.)
     """

@@ -20,7 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import closed_loop, metrics, mpc, plots
+from jax4wis import closed_loop, metrics, mpc, scenarios
+from jax4wis.apps import plots
 from jax4wis.dyc import DYCConfig
 from jax4wis.params import VehicleParams
 
@@ -47,13 +48,13 @@ def main(argv=None):
     weights = jax.tree.map(lambda *v: jnp.stack([jnp.asarray(x, jnp.float32) for x in v]),
                            *[r[1] for r in runs])
     scen = jax.tree.map(lambda *v: jnp.stack(v),
-                        *[closed_loop.paper_scenario(mu_low=m) for _, _, m in runs])
+                        *[scenarios.paper_scenario(mu_low=m) for _, _, m in runs])
     sim = jax.jit(jax.vmap(lambda w, sc: closed_loop.simulate(params, w, sc, n, cfg)[1]))
     t0 = time.perf_counter()
     logs = jax.block_until_ready(sim(weights, scen))
     wall = time.perf_counter() - t0
-    scene = closed_loop.paper_scenario().scene
-    speed = float(closed_loop.paper_scenario().speed)
+    scene = scenarios.paper_scenario().scene
+    speed = float(scenarios.paper_scenario().speed)
     rows = []
     for i, (wn, _, m) in enumerate(runs):
         log = jax.tree.map(lambda v, i=i: np.asarray(v[i]), logs)
@@ -65,7 +66,7 @@ def main(argv=None):
 
     # what the reference itself asks of the tires: a_y = v^2 kappa along the APF path
     # (over the paper's 10 s, whatever --seconds is), before, on and after the patch
-    road = closed_loop.paper_scenario().road
+    road = scenarios.paper_scenario().road
     lo, hi = float(np.ravel(road.patch_x0)[0]), float(np.ravel(road.patch_x1)[0])
     xd, yd = metrics.reference_path(scene, speed, 10.0, cfg.plant.control_dt)
     a_y = speed**2 * np.abs(np.gradient(np.arctan(np.gradient(yd, xd)), xd))
@@ -83,7 +84,7 @@ def main(argv=None):
     fig, axes = plt.subplots(len(a.mu_low), 1, figsize=(10, 3.2 * len(a.mu_low)), squeeze=False)
     for k, m in enumerate(a.mu_low):
         ax = axes[k, 0]
-        plots.scene_panel(ax, scene, closed_loop.paper_scenario(mu_low=m).road, x_ref, y_ref)
+        plots.scene_panel(ax, scene, scenarios.paper_scenario(mu_low=m).road, x_ref, y_ref)
         for i, (wn, _, mm) in enumerate(runs):
             if mm == m:
                 ax.plot(np.asarray(logs.x[i]), np.asarray(logs.y[i]), label=wn)

@@ -295,7 +295,8 @@ def test_bad_definitions_refused(make):
 
 
 def test_space_maps_and_told_params_checked():
-    space = bo.paper_lstm_space()
+    from jax4wis.apps.tune_lstm import paper_lstm_space
+    space = paper_lstm_space()
     assert space.names == ("max_epochs", "validation_frequency", "gradient_threshold",
                            "initial_learning_rate", "drop_period", "drop_factor",
                            "mini_batch_size", "sequence_length")

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from jax4wis import cli
+from jax4wis.apps import cli
 
 
 def _run(capsys, *argv):
@@ -57,7 +57,7 @@ def test_output_folder_with_data_is_refused_unless_overwrite(capsys, tmp_path):
 
 
 def test_failure_midway_leaves_no_output(capsys, tmp_path, monkeypatch):
-    from jax4wis import plots
+    from jax4wis.apps import plots
 
     def broken(*a, **k):
         raise RuntimeError("disk full")
@@ -136,7 +136,8 @@ def test_missing_or_corrupt_lstm_is_one_clear_line(capsys, tmp_path):
     assert code == 2 and "--lstm" in err and len(err.strip().splitlines()) == 1, err
     bad = tmp_path / "bad"
     bad.mkdir()
-    src = os.path.join(os.path.dirname(cli.__file__), "weights", "lstm")
+    from jax4wis import lstm
+    src = lstm.DEFAULT_WEIGHTS
     (bad / "config.json").write_text(open(os.path.join(src, "config.json")).read())
     (bad / "weights.msgpack").write_bytes(b"\x00garbage")
     code, _, err = _run(capsys, "simulate", "--estimator", "lstm", "--lstm", str(bad),
@@ -157,7 +158,7 @@ def test_evaluate_prints_table_iii_and_its_ekf_rmse_is_rederived(capsys, tmp_pat
     import jax
     import jax.numpy as jnp
 
-    from jax4wis import datagen, ekf, sensors
+    from jax4wis import ekf, sensors
     from jax4wis.params import VehicleParams
 
     code, stdout, err = _run(capsys, "evaluate", "--data", held_out, "--out",
@@ -170,7 +171,7 @@ def test_evaluate_prints_table_iii_and_its_ekf_rmse_is_rederived(capsys, tmp_pat
     sens = np.load(os.path.join(held_out, "shard_00000.sensors.npy"))
     truth = np.load(os.path.join(held_out, "shard_00000.truth.npy"))
     forces = np.load(os.path.join(held_out, "shard_00000.forces.npy"))
-    cols = list(datagen.GROUPS["truth"])
+    cols = list(sensors.GROUPS["truth"])
     u = truth[:, :, [cols.index(f"steer_{w}") for w in "FL FR RL RR".split()]
               + [cols.index(f"torque_{w}") for w in "FL FR RL RR".split()]]
     names = list(sensors.CHANNELS)

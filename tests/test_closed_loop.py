@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from jax4wis import apf, closed_loop, metrics, mpc, units
+from jax4wis import apf, closed_loop, metrics, mpc, scenarios, units
 from jax4wis.params import RoadParams, VehicleParams
 
 P = VehicleParams()
@@ -17,7 +17,7 @@ N = 100  # 1 s at 100 Hz
 def straight_runs():
     """Two runs with the obstacle out of reach: all controllers should just keep lane and speed."""
     cfg = closed_loop.LoopConfig(controller="4wisd-dyc")
-    scen = closed_loop.Scenario(
+    scen = scenarios.Scenario(
         road=RoadParams.patch(0.85, 0.5, 5.0, 15.0),
         scene=apf.Scene(obstacle_x=jnp.asarray(1e4)), speed=jnp.asarray(units.kmh(80.0)))
     batch = jax.tree.map(lambda v: jnp.stack([v, v]), scen)
@@ -91,10 +91,10 @@ def test_paper_scenario_4wisd_dyc_clears_the_obstacle_and_stays_on_the_road():
                                  dyc=DYCConfig(mu_mode="oracle"))
     mus = (0.85, 0.2)
     scen = jax.tree.map(lambda *v: jnp.stack(v),
-                        *[closed_loop.paper_scenario(mu_low=m) for m in mus])
+                        *[scenarios.paper_scenario(mu_low=m) for m in mus])
     n = 1000
     logs = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(P, mpc.TUNED, sc, n, cfg)[1]))(scen)
-    one = closed_loop.paper_scenario()
+    one = scenarios.paper_scenario()
     for i, mu in enumerate(mus):
         g = jax.tree.map(lambda v, i=i: np.asarray(v)[i], logs)
         m = metrics.compute(g, one.scene, float(one.speed), P, 0.01, 10.0)

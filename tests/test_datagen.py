@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jax4wis import datagen, units
-from jax4wis.params import VehicleParams
+from jax4wis import datagen, sensors, units
+from jax4wis.params import PlantConfig, VehicleParams
 
 SECONDS, RATE = 0.5, 100.0  # 50 samples per scenario keeps compiles small
 
@@ -34,7 +34,7 @@ def test_layout_and_metadata(dataset):
     assert meta["scenarios_written"] == 6 and meta["scenarios_dropped_nonfinite"] == 0
     assert [s["scenarios"] for s in meta["shards"]] == [4, 2]  # last chunk padded, pad dropped
     for sh in meta["shards"]:
-        for g, names in datagen.GROUPS.items():
+        for g, names in sensors.GROUPS.items():
             a = np.load(os.path.join(path, f"{sh['name']}.{g}.npy"))
             assert a.shape == (sh["scenarios"], 50, len(names)) and a.dtype == np.float32
     with open(os.path.join(path, "metadata.json")) as f:
@@ -64,7 +64,7 @@ def test_same_seed_same_bytes_and_scenarios_do_not_depend_on_count(dataset, tmp_
 
 def test_nonfinite_scenarios_are_counted_not_written(tmp_path):
     n_steps = int(SECONDS * RATE)
-    real = datagen.make_batch_fn(None, n_steps, datagen.config_for_rate(RATE))
+    real = datagen.make_batch_fn(None, n_steps, PlantConfig.at_rate(RATE))
 
     def poisoned(keys):
         scen, logs = real(keys)
@@ -98,8 +98,8 @@ def test_loader_windows_equal_the_stored_arrays(dataset):
 
 def test_rate_must_divide_the_plant_rate():
     with pytest.raises(ValueError, match="divide"):
-        datagen.config_for_rate(300.0)
-    assert datagen.config_for_rate(100.0).n_sub == 10
+        PlantConfig.at_rate(300.0)
+    assert PlantConfig.at_rate(100.0).n_sub == 10
 
 
 def test_linear_steer_gives_the_requested_bicycle_acceleration():

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jax4wis import apf, controller_tuning as ct, mpc, qp
+from jax4wis import apf, controller_tuning as ct, mpc, qp, rundir, scenarios
+from jax4wis.apps import tune_controller
 from jax4wis.params import VehicleParams
 
 P = VehicleParams()
@@ -24,8 +25,8 @@ def _mpc_first_moves(wv, x0, u0, fx, ref, implicit):
     p, q, am, lo, hi, xs, soft = mpc.build_qp(CFG, w, f_mat, h_mat, e_vec,
                                               jnp.concatenate([x0, u0]), ref, u0)
     solve = qp.solve_implicit if implicit else qp.solve
-    res = solve(p, q, am, lo, hi, x_scale=xs, soft=soft, tol=1e-10, maxiter=20000,
-                rho_soft=10.0)
+    res = solve(p, q, am, lo, hi, x_scale=xs, soft=soft,
+                settings=qp.QPSettings(tol=1e-10, maxiter=20000, rho_soft=10.0))
     return res.z, res.status
 
 
@@ -71,8 +72,8 @@ def test_soft_qp_implicit_gradient_matches_finite_differences():
         def f(d, implicit):
             soft = qp.Soft(d["S"], d["ls"], d["us"], d["w1"], d["w2"])
             solve = qp.solve_implicit if implicit else qp.solve
-            res = solve(d["P"], d["q"], d["A"], d["l"], d["u"], soft=soft, tol=1e-11,
-                        maxiter=50000)
+            res = solve(d["P"], d["q"], d["A"], d["l"], d["u"], soft=soft,
+                        settings=qp.QPSettings(tol=1e-11, maxiter=50000))
             return c @ res.z, res
 
         _, res = jax.jit(f, static_argnums=1)(data, False)
@@ -121,9 +122,9 @@ def problem():
     with jax.enable_x64(True):
         est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)   # float32 on disk
         est = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), est)
-        prob = ct.Problem(SETUP, lstm_est=est, log=lambda *a: None)
+        prob = tune_controller.Problem(SETUP, lstm_est=est, log=lambda *a: None)
         prob.specs = {"train": SPECS, "held_out": SPECS[::-1]}
-        prob.scens = {k: ct.scenarios(v) for k, v in prob.specs.items()}
+        prob.scens = {k: scenarios.batch(v) for k, v in prob.specs.items()}
         yield prob
 
 
@@ -169,12 +170,12 @@ def test_tuning_run_records_resumes_and_reports(problem, tmp_path):
     with jax.enable_x64(True):
         out = str(tmp_path / "run")
         kw = dict(budget_s=None, lr=0.05, progress=False, log=lambda *a: None, problem=problem)
-        s = ct.tune(out, SETUP, ct.METHODS, steps=2, trials=3, **kw)
-        hist = {m: ct._read_jsonl(os.path.join(out, m, "history.jsonl")) for m in ct.METHODS}
-        assert [len(hist[m]) for m in ct.METHODS] == [2, 3]
+        s = tune_controller.tune(out, SETUP, tune_controller.METHODS, steps=2, trials=3, **kw)
+        hist = {m: rundir.read_jsonl(os.path.join(out, m, "history.jsonl")) for m in tune_controller.METHODS}
+        assert [len(hist[m]) for m in tune_controller.METHODS] == [2, 3]
         x0 = np.log(problem.x0)
         j0, _, g0 = problem.value_and_grad(x0)
-        for m in ct.METHODS:
+        for m in tune_controller.METHODS:
             assert hist[m][0]["J"] == pytest.approx(j0, rel=1e-9)
             assert s["methods"][m]["best"]["train"]["J"] == min(r["J"] for r in hist[m])
         th1 = np.log([hist["gradient"][1]["theta"][k] for k in ct.PARAM_NAMES])
@@ -185,17 +186,17 @@ def test_tuning_run_records_resumes_and_reports(problem, tmp_path):
         with open(os.path.join(out, "summary.json")) as f:
             assert json.load(f)["methods"]["bayes"]["evaluations"] == 3
         # resume: more steps and trials continue the same runs (earlier rows untouched)
-        ct.tune(out, SETUP, ct.METHODS, steps=3, trials=4, **kw)
+        tune_controller.tune(out, SETUP, tune_controller.METHODS, steps=3, trials=4, **kw)
         for m, n in (("gradient", 3), ("bayes", 4)):
-            h2 = ct._read_jsonl(os.path.join(out, m, "history.jsonl"))
+            h2 = rundir.read_jsonl(os.path.join(out, m, "history.jsonl"))
             assert len(h2) == n and h2[:n - 1] == hist[m]
         with pytest.raises(ValueError, match="another setup"):
-            ct.tune(out, dataclasses.replace(SETUP, seconds=0.4), ct.METHODS, steps=1,
+            tune_controller.tune(out, dataclasses.replace(SETUP, seconds=0.4), tune_controller.METHODS, steps=1,
                     trials=1, **{**kw, "problem": None})
 
 
 def test_cli_refuses_bad_numbers_in_one_line(tmp_path, capsys):
-    from jax4wis import cli
+    from jax4wis.apps import cli
 
     out = tmp_path / "run"
     assert cli.main(["tune-controller", "--out", str(out), "--range-factor", "0.5"]) == 2
@@ -220,14 +221,14 @@ class _Quadratic:
 
     def value_and_grad(self, theta):
         self.calls += 1
-        aux = {k: np.zeros(1) for k in ct._TERMS} | {"qp_failures": np.zeros(1)}
+        aux = {k: np.zeros(1) for k in tune_controller._TERMS} | {"qp_failures": np.zeros(1)}
         if theta[0] > 0.12:
             return float("nan"), aux, np.full(8, np.nan)
         return float(np.sum((theta - self.target) ** 2)), aux, 2 * (theta - self.target)
 
 
 def test_gradient_loop_steps_back_from_non_finite_points(tmp_path):
-    hist = ct.run_gradient(_Quadratic(), str(tmp_path), steps=8, budget_s=None, lr=0.05,
+    hist = tune_controller.run_gradient(_Quadratic(), str(tmp_path), steps=8, budget_s=None, lr=0.05,
                            progress=False)
     bad = [i for i, r in enumerate(hist) if not r["finite"]]
     assert bad, "the NaN region was never reached"
@@ -246,13 +247,13 @@ def test_gradient_loop_resume_equals_an_uninterrupted_run(tmp_path):
 
     q = _Quadratic()
     q.target = np.full(8, -0.4)   # stay in the finite region
-    whole = ct.run_gradient(q, str(tmp_path / "a"), 6, None, 0.05, progress=False)
+    whole = tune_controller.run_gradient(q, str(tmp_path / "a"), 6, None, 0.05, progress=False)
     part = tmp_path / "b"
-    ct.run_gradient(q, str(part), 3, None, 0.05, progress=False)
+    tune_controller.run_gradient(q, str(part), 3, None, 0.05, progress=False)
     with open(os.path.join(part, "history.jsonl"), "a") as f:
         f.write('{"step": 3, "theta": {}, "finite": true, "J": 0.0, "elapsed_s": 1.0}\n')
-    resumed = ct.run_gradient(q, str(part), 6, None, 0.05, progress=False)
+    resumed = tune_controller.run_gradient(q, str(part), 6, None, 0.05, progress=False)
     strip = lambda rows: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in rows]  # noqa: E731
     assert strip(resumed) == strip(whole)
     with pytest.raises(ValueError, match="--lr"):
-        ct.run_gradient(q, str(part), 7, None, 0.1, progress=False)
+        tune_controller.run_gradient(q, str(part), 7, None, 0.1, progress=False)

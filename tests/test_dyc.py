@@ -5,11 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 from conftest import N_STEPS, simulate
 
-from jax4wis import dyc, units, vehicle
+from jax4wis import dyc, models, units, vehicle
 from jax4wis.params import RoadParams, VehicleParams
 
 P = VehicleParams()
-CFG = dyc.DYCConfig()
+CFG = dyc.DYCGains()
 
 
 def test_torque_split_reproduces_the_requested_yaw_moment_at_any_steer():
@@ -45,7 +45,7 @@ def test_positive_yaw_moment_request_turns_the_car_left():
 
 def test_quasi_static_loads_balance_forces_and_moments():
     for ax, ay in ((0.0, 0.0), (-4.0, 0.0), (0.0, 6.0), (2.0, -5.0)):
-        fz = np.asarray(dyc.quasi_static_loads(P, ax, ay), np.float64)
+        fz = np.asarray(models.quasi_static_loads(P, ax, ay), np.float64)
         m, g, h = float(P.mass), float(P.g), float(P.h_cg)
         np.testing.assert_allclose(fz.sum(), m * g, rtol=1e-6)
         # pitch: loads' moment about the CG balances the inertial force at CG height
@@ -56,7 +56,7 @@ def test_quasi_static_loads_balance_forces_and_moments():
         tw = float(P.track)
         np.testing.assert_allclose(0.5 * tw * (fz[1] + fz[3] - fz[0] - fz[2]), m * ay * h,
                                    rtol=1e-5, atol=1e-2)
-    np.testing.assert_allclose(np.asarray(dyc.quasi_static_loads(P, 0.0, 0.0)),
+    np.testing.assert_allclose(np.asarray(models.quasi_static_loads(P, 0.0, 0.0)),
                                np.asarray(P.fz_static), rtol=1e-6)
 
 
@@ -66,7 +66,7 @@ def test_desired_yaw_rate_lags_the_bicycle_model_and_is_friction_bounded():
     r_t = 0.0
     for _ in range(200):
         r_t, r_des = step(r_t, 0.85)
-    np.testing.assert_allclose(float(r_t), float(dyc.bicycle_yaw_rate(P, v, units.deg(1.0))),
+    np.testing.assert_allclose(float(r_t), float(models.bicycle_yaw_rate(P, v, units.deg(1.0))),
                                rtol=1e-4)
     _, r_low = step(r_t, 0.2)
     np.testing.assert_allclose(float(r_low), 0.85 * 0.2 * units.G / v, rtol=1e-6)

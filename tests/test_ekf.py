@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import hold, simulate
-from jax4wis import dyc, ekf, rollout, sensors, units, vehicle
+from jax4wis import ekf, models, rollout, sensors, units, vehicle
 from jax4wis.params import RoadParams
 
 
@@ -109,7 +109,7 @@ def test_non_finite_measurement_is_skipped_and_counted(params):
     # a step whose whole measurement is missing is exactly the prediction
     st0 = ekf.init(params, cfg, y[0], u[0])
     st1 = ekf.step(params, cfg, st0, jnp.full(9, jnp.nan), u[1], 0.01)
-    fz = dyc.quasi_static_loads(params, 0.0, 0.0)
+    fz = models.quasi_static_loads(params, 0.0, 0.0)
     x_pred = st0.x + 0.01 * ekf.derivative(params, cfg, st0.x, st0.u, fz)
     np.testing.assert_allclose(np.asarray(st1.x), np.asarray(x_pred), rtol=1e-6)
     assert int(st1.skipped) == 1

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jax4wis import closed_loop, ekf, mpc, sensors, vehicle
+from jax4wis import closed_loop, ekf, mpc, scenarios, sensors, vehicle
 from jax4wis.params import VehicleParams
 
 P = VehicleParams()
@@ -13,7 +13,7 @@ N = 200  # 2 s at 100 Hz: the avoidance manoeuvre has begun
 
 
 def _batch(seeds):
-    scen = closed_loop.paper_scenario(mu_low=0.2)
+    scen = scenarios.paper_scenario(mu_low=0.2)
     b = jax.tree.map(lambda v: jnp.stack([v] * len(seeds)), scen)
     return b.replace(noise_seed=jnp.asarray(seeds, jnp.int32))
 
@@ -90,14 +90,14 @@ def test_estimator_settings_are_checked():
         closed_loop.LoopConfig(estimator="ukf")
     cfg = closed_loop.LoopConfig(estimator="lstm")
     with pytest.raises(ValueError, match="trained weights"):
-        closed_loop.init(P, closed_loop.paper_scenario(), cfg)
+        closed_loop.init(P, scenarios.paper_scenario(), cfg)
 
 
 def test_stop_off_road_freezes_a_lost_run():
     """4wisd-dyc with the linear-tire guess leaves the road over the 0.2 patch; with
     ``stop_off_road`` its state is held from then on and no more QP iterations run."""
     cfg = closed_loop.LoopConfig(controller="4wisd-dyc", estimator="none", stop_off_road=True)
-    scen = closed_loop.paper_scenario(mu_low=0.2)
+    scen = scenarios.paper_scenario(mu_low=0.2)
     log = jax.tree.map(np.asarray, jax.jit(
         lambda sc: closed_loop.simulate(P, mpc.TUNED, sc, 450, cfg)[1])(scen))
     off = log.off_road

@@ -6,7 +6,7 @@ import os
 import jax
 import numpy as np
 
-from jax4wis import closed_loop, datagen, dyc, loopdata, sensors
+from jax4wis import closed_loop, datagen, dyc, loopdata, mpc, scenarios, sensors
 from jax4wis.params import VehicleParams
 
 
@@ -20,7 +20,11 @@ def test_closed_loop_data_rows_are_the_loops_readings_and_commands(tmp_path):
     inputs = np.load(os.path.join(out, "shard_00000.inputs.npy"))
     assert sens.shape == (2, 50, len(sensors.CHANNELS)) and inputs.shape == (2, 50, 8)
     # scenario 1 again through closed_loop.simulate: row k = after step k, command of step k
-    scen, w = loopdata.sample(jax.random.fold_in(jax.random.key(4), 1))
+    specs, wspecs = loopdata.sample(2, 4)
+    # the table records what was simulated: the scene in float32
+    assert np.isclose(meta["scenarios"]["obstacle_x_m"][1], specs[1]["obstacle_x_m"], rtol=1e-6)
+    scen = scenarios.from_spec(specs[1], dtype=np.float32)
+    w = mpc.MPCWeights(q_phi=wspecs[1]["q"], q_y=wspecs[1]["q"], r=wspecs[1]["r"])
     cfg = closed_loop.LoopConfig(controller="4wisd-dyc", estimator="oracle",
                                  dyc=dyc.DYCConfig(mu_mode="oracle"))
     log = jax.jit(lambda sc, w: closed_loop.simulate(VehicleParams(), w, sc, 50, cfg)[1])(

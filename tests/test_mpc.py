@@ -119,9 +119,9 @@ def test_constrained_mpc_qps_match_osqp(method):
     """
     qps = [_mpc_qp(s, mpc.TUNED) for s in range(12)]
     batch = [jnp.stack(v) for v in zip(*qps)]
-    kw = dict(tol=1e-5, maxiter=4000) if method == "boxosqp" else {}
-    res = jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5], method=method, **kw)))(
-        *batch)
+    st = (qp.QPSettings(method=method, tol=1e-5, maxiter=4000) if method == "boxosqp"
+          else qp.QPSettings())
+    res = jax.jit(jax.vmap(lambda *a: qp.solve(*a[:5], x_scale=a[5], settings=st)))(*batch)
     assert np.sum(~np.asarray(res.unconstrained)) >= 6  # most of them need iterations
     solved = np.asarray(res.status) == qp.SOLVED
     assert solved.sum() >= (12 if method == "admm" else 6)
@@ -173,7 +173,7 @@ def test_soft_rows_match_osqp_with_explicit_slacks():
         # polishing covers soft rows outside their bounds; a row held exactly at its
         # bound by a linear penalty (w1 > 0) is left to ADMM, so ask it for more
         tol = 1e-3 if trial == 0 else 1e-5
-        res = jax.jit(functools.partial(qp.solve, tol=tol))(
+        res = jax.jit(functools.partial(qp.solve, settings=qp.QPSettings(tol=tol)))(
             *[jnp.asarray(v, jnp.float32) for v in (pm, q, am, lo, hi)], soft=soft)
         assert int(res.status) == qp.SOLVED
         ref_z = _osqp_slacks(pm, q, am, lo, hi, sm, ls, us, w1, w2)
@@ -198,7 +198,7 @@ def test_admm_shares_an_unbatched_row_matrix():
 def test_bad_method_is_refused():
     pm, q, am, lo, hi, xs = _mpc_qp(0, mpc.TUNED)
     with pytest.raises(ValueError, match="method"):
-        qp.solve(pm, q, am, lo, hi, method="simplex")
+        qp.solve(pm, q, am, lo, hi, settings=qp.QPSettings(method="simplex"))
 
 
 def test_random_box_qps_match_osqp():
@@ -225,9 +225,9 @@ def test_solve_batch_compacted_matches_osqp():
     explicit-slack form."""
     qps = [_mpc_qp(s, mpc.TUNED) for s in range(12)]
     pm, q, am, lo, hi, xs = [jnp.stack(v) for v in zip(*qps)]
-    kw = dict(chunk=5, tail_chunk=2, first_iters=10)
+    st = qp.QPSettings(chunk=5, tail_chunk=2, first_iters=10)
     # reached as code written for one problem meets it: through vmap (custom_vmap)
-    res = jax.jit(jax.vmap(lambda *a: qp.solve_compacting(*a[:5], x_scale=a[5], **kw),
+    res = jax.jit(jax.vmap(lambda *a: qp.solve_compacting(*a[:5], x_scale=a[5], settings=st),
                            in_axes=(0, 0, None, 0, 0, None)))(pm, q, am[0], lo, hi, xs[0])
     assert np.sum(~np.asarray(res.unconstrained)) >= 6
     assert np.all(np.asarray(res.status) == qp.SOLVED)
@@ -244,9 +244,9 @@ def test_solve_batch_compacted_matches_osqp():
     sq = [_mpc_qp_full(s, mpc.TUNED, cfg) for s in range(12)]  # tight |Y| bound: soft rows bind
     pm, q, am, lo, hi, xs = [jnp.stack([v[k] for v in sq]) for k in range(6)]
     soft = jax.tree.map(lambda *v: jnp.stack(v), *[v[6] for v in sq])
-    kw = dict(rho=cfg.qp_rho, rho_soft=cfg.qp_rho_soft, tol=cfg.qp_tol)
+    st = cfg.qp.replace(chunk=4, tail_chunk=3)
     maxiter = jnp.full(12, 300).at[3].set(0)
-    got = jax.jit(functools.partial(qp.solve_batch, chunk=4, tail_chunk=3, **kw))(
+    got = jax.jit(functools.partial(qp.solve_batch, settings=st))(
         pm, q, am, lo, hi, x_scale=xs, soft=soft, maxiter=maxiter)
     solved = np.asarray(got.status) == qp.SOLVED
     assert np.sum(~np.asarray(got.unconstrained)) >= 6 and solved.sum() >= 10

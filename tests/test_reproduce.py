@@ -10,7 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from jax4wis import cli, metrics, reproduce
+from jax4wis import metrics
+from jax4wis.apps import cli, reproduce
 
 TINY = reproduce.ReproduceConfig(seconds=0.3, sweep=2, pretrained=True,
                                  controllers=("4wisd-dyc",), estimators=("oracle", "lstm"))
@@ -72,11 +73,12 @@ import numpy as np, jax
 pid = int(sys.argv[1])
 jax.distributed.initialize({addr!r}, num_processes=2, process_id=pid)
 assert len(jax.devices()) == 8 and len(jax.local_devices()) == 4, jax.devices()
-from jax4wis import lstm, reproduce
+from jax4wis import lstm, sharding
+from jax4wis.apps import reproduce
 est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)
 if pid == 1:  # a process whose own weights differ is overruled by process 0's
     est = jax.tree.map(lambda v: v + 1.0, est)
-est = reproduce.sync_from_first_process(est)
+est = sharding.sync_from_first_process(est)
 lg = reproduce.run_batch("4wisd-dyc", "lstm", {scens}, 30, True, est)
 if pid == 0:
     np.save({out!r}, np.stack([lg.y, lg.r], -1))

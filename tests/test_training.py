@@ -2,7 +2,6 @@
 divergence and bad input are refused clearly, evaluate == NumPy RMSE, the script."""
 
 import dataclasses
-import importlib.util
 import json
 import os
 
@@ -202,11 +201,8 @@ def test_paper_config_and_schedule():
 
 
 def _script():
-    path = os.path.join(os.path.dirname(__file__), "..", "train", "train_lstm.py")
-    spec = importlib.util.spec_from_file_location("train_lstm", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from jax4wis.apps import train
+    return train
 
 
 def test_script_help_and_bad_input(data, tmp_path, capsys):
@@ -237,20 +233,19 @@ def test_script_trains(data, tmp_path, capsys):
 
 
 def test_training_data_parallel_over_host_devices_equals_one_device(data, full_run, tmp_path):
-    """The script in a fresh interpreter with --host-devices 2 splits the CPU into two XLA
+    """``jax4wis train`` in a fresh interpreter with --host-devices 2 splits the CPU into two XLA
     devices and shards every mini-batch over them: the same run as on one device (losses
     to float32 rounding of the summed gradient)."""
     import subprocess
     import sys
 
     out = str(tmp_path / "dp")
-    path = os.path.join(os.path.dirname(__file__), "..", "train", "train_lstm.py")
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     argv = ["--data", data, "--out", out, "--epochs", "3", "--batch", "4", "--sequence-length",
             "50", "--hidden", "12", "--seed", "1", "--lr", "0.01", "--validation-frequency",
             "3", "--drop-period", "2", "--drop-factor", "0.5", "--no-progress",
             "--host-devices", "2"]
-    p = subprocess.run([sys.executable, path, *argv], env=env, capture_output=True, text=True,
+    p = subprocess.run([sys.executable, "-m", "jax4wis.apps.cli", "train", *argv], env=env, capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert json.loads(p.stdout)["data_parallel_devices"] == 2
@@ -271,11 +266,11 @@ def test_host_cpu_request_keeps_a_set_count_and_a_started_jax(monkeypatch):
 
 
 def test_tune_runs_trials_records_failures_and_resumes(data, tmp_path):
-    """GP-EI tuning over two hyperparameters with ``jax4wis.tune``: a mini-batch larger
+    """GP-EI tuning over two hyperparameters with ``jax4wis.apps.tune_lstm``: a mini-batch larger
     than the training windows (40) fails with its reason and the search goes on; the best
     trial's weights and config are kept; running again with the same budget is a no-op."""
     from jax4wis import bayesopt as bo
-    from jax4wis import tune
+    from jax4wis.apps import tune_lstm as tune
 
     space = bo.Space((bo.Real("initial_learning_rate", 0.003, 0.03, log=True),
                       bo.Integer("mini_batch_size", 4, 64)))

@@ -3,7 +3,7 @@
 The paper tunes its LSTM's eight hyperparameters (Table II) by GP-EI (Section II-B).
 Modules:
 
-    space        Real / Integer / Space, paper_lstm_space(): x <-> unit cube
+    space        Real / Integer / Space: x <-> unit cube
     qmc          scrambled Halton points (initial design, candidates)
     gp           Matern-5/2 ARD GP, MAP hyperparameters, posterior (float64)
     acquisition  EI and numerically stable ln EI
@@ -26,8 +26,8 @@ from jax4wis.bayesopt.optimizer import (Optimizer, Result, Trial, append_log, lo
                                         log_config, minimize, open_run, resume)
 from jax4wis.bayesopt.plot import plot_trials
 from jax4wis.bayesopt.propose import BOConfig
-from jax4wis.bayesopt.space import Integer, Real, Space, paper_lstm_space
+from jax4wis.bayesopt.space import Integer, Real, Space
 
 __all__ = ["BOConfig", "GPConfig", "Integer", "Optimizer", "Real", "Result", "Space",
            "Trial", "append_log", "load_log", "log_config", "minimize", "open_run",
-           "paper_lstm_space", "plot_trials", "resume"]
+           "plot_trials", "resume"]

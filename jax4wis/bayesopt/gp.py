@@ -16,17 +16,13 @@ Hyperparameters maximise  ln p(y | theta) + ln p(theta), with priors on their lo
   dimension-scaled prior of Hvarfner, Hellsten & Nardi (2024, "Vanilla Bayesian
   optimization performs great in high dimensions", BoTorch's default: normal, c =
   sqrt2, s = sqrt3). The default is c = -0.3 (median l = 0.74 sqrt(D) in the unit
-  cube), s_short = 2.0, s_long = 0.5. The centre was picked on Branin and Hartmann6 at
-  25-50 evaluations, where BoTorch's (l ~ 10 in 6-D) left whole dimensions unmodelled
-  and the search no better than random. The two scales come from two failures on
-  opposite sides of it (bench/README.md, 20 seeds). Long: with a symmetric s = 1.3, at
-  15 points Hartmann3's x0 length scale was mostly fitted at 4-8 on a cube 1 wide, so
-  x0 looked nearly irrelevant (5-10 where the search got stuck), and 6 of 20 seeds
-  ended in a local minimum; with s = 0.5 none did (x0's length scale 0.6-3.2 at 15
-  points), nor with the default, which has that scale above the median. Short:
-  Shekel-10's wells are about 0.03 of the cube wide; with s = 0.5 on both sides the
-  global well was found in 1 of 20 seeds, with 2.0 below the median in 5. A floor
-  ``l >= lengthscale_floor`` bounds the wiggliness.
+  cube), s_short = 2.0, s_long = 0.5. The centre is shorter than BoTorch's, whose long
+  length scales (l ~ 10 in 6-D) leave whole dimensions unmodelled at 25-50 evaluations.
+  The scales differ because too long and too short length scales fail in different
+  places: a loose scale above the median lets a relevant input look irrelevant, and the
+  search stalls in a local minimum (Hartmann3); a tight one below it keeps out the short
+  length scales that narrow wells need (Shekel-10). How they were chosen is in
+  docs/bayesopt.md. A floor ``l >= lengthscale_floor`` bounds the wiggliness.
 * ``ln s_f^2 ~ N(0, 1)`` (standardised outputs have unit variance).
 * noise: fixed ``noise_floor`` (deterministic objectives) or ``ln s_n^2 ~ N(-4, 1)``
   bounded below by ``noise_floor`` (noisy objectives).
@@ -88,8 +84,8 @@ class GPConfig:
       n_steps: most L-BFGS iterations per run.
       gtol: a run stops early once every component of the gradient of the objective
         (per observation, in the raw variables) is below this; the fit starts from the
-        previous proposal's, so a few iterations usually do (measured: 6-8 from a warm
-        start, 15 not always enough after the model changed).
+        previous proposal's, so a few iterations usually do, while a fixed count could
+        be too few after the model changed (docs/bayesopt.md).
       linesearch: "backtracking" (cheaper per step) or "zoom" (optax's default).
     """
 
@@ -161,8 +157,8 @@ class Posterior(NamedTuple):
 
 def _scaled_distance(x1, x2, lengthscale):
     """Inputs over the length scales a = x1 / l, b = x2 / l, and r (n1, n2), r^2."""
-    # r^2 = |a|^2 + |b|^2 - 2 a.b (a matmul): XLA:CPU ran the (n1, n2, D) difference
-    # and its minor-axis sum 4-7x slower (forward), 3x (gradient). The cancellation
+    # r^2 = |a|^2 + |b|^2 - 2 a.b (a matmul): on XLA:CPU the (n1, n2, D) difference and
+    # its minor-axis sum are slower, forward and gradient (docs/bayesopt.md). The cancellation
     # error, ~1e-16 |a|^2 <= 1e-12 D at the length-scale floor, moves k by ~1e-12 s_f^2,
     # far below the noise floor; clamping at 0 keeps duplicates at r = 0.
     a, b = x1 / lengthscale, x2 / lengthscale
@@ -269,9 +265,9 @@ def _lml_fwd(ls, sf2, sn2, x, y, mask):
 def _lml_bwd(res, g):
     """The classic gradient: dL = -tr(W dK) / 2 with W = K^-1 - alpha alpha^T.
 
-    Value and gradient by autodiff through the Cholesky factor cost about 3.5x the value
-    alone (3.8 against 1.1 ms at 128 points, this machine); here one explicit K^-1 and
-    O(N^2 D) elementwise work and matmuls (a fit 1.5-1.7x faster, bench/README.md). With
+    Value and gradient by autodiff through the Cholesky factor cost several times the
+    value alone; here one explicit K^-1 and O(N^2 D) elementwise work and matmuls, which
+    makes a fit faster (docs/bayesopt.md). With
     the kernel's radial derivative dk/dr = -G r, G = 5/3 s_f^2 (1 + sqrt5 r)
     exp(-sqrt5 r), and a = x / l:
 
@@ -371,8 +367,7 @@ def posterior(p: GPParams, data: GPData) -> Posterior:
 
     The factor's inverse is formed here so that ``predict`` needs no LAPACK call: the
     acquisition's L-BFGS line search calls it inside a vmapped while loop, where a
-    batched triangular solve hung XLA:CPU at 256 training points (measured: the
-    129th proposal never returned)."""
+    batched triangular solve hung XLA:CPU at 256 training points (docs/bayesopt.md)."""
     _, (_, _, _, _, eye, _, chol, alpha) = _lml_parts(
         p.lengthscale, p.signal_var, p.noise_var, data.x, data.y, data.mask)
     chol_inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)

@@ -29,12 +29,12 @@ import math
 import numbers
 import os
 import time
-import warnings
 from typing import Callable, NamedTuple
 
 import jax
 import numpy as np
 
+from jax4wis import rundir
 from jax4wis.bayesopt import gp, qmc
 from jax4wis.bayesopt.propose import BOConfig, bucket, propose
 from jax4wis.bayesopt.space import Space
@@ -272,10 +272,7 @@ class Optimizer:
 # ---- log ----
 def append_log(path, obj) -> None:
     """Append one JSON line to a log and fsync it (a crash loses at most that line)."""
-    with open(path, "a") as f:
-        f.write(json.dumps(obj, allow_nan=False) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    rundir.append_jsonl(path, obj)
 
 
 def _check_header(obj, path):
@@ -287,17 +284,9 @@ def _check_header(obj, path):
 def load_log(path) -> tuple:
     """(header dict, [Trial]) from a log. Every line must parse, except a torn last line
     (no final newline: a crash mid-write), which is ignored."""
-    with open(path) as f:
-        text = f.read()
-    if text and not text.endswith("\n"):
-        warnings.warn(f"{path}: ignoring a torn last line", stacklevel=2)
-        text = text[: text.rfind("\n") + 1]
-    objs = []
-    for k, ln in enumerate(text.splitlines()):
-        try:
-            objs.append(json.loads(ln))
-        except json.JSONDecodeError:
-            raise ValueError(f"{path}: line {k + 1} is not JSON") from None
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such log")
+    objs = rundir.read_jsonl(path, warn_torn=True)
     _check_header(objs[0] if objs else None, path)
     trials = []
     for o in objs[1:]:

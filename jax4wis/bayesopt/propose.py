@@ -49,16 +49,15 @@ class BOConfig:
         the best one, then draws without replacement with probability proportional to
         EI, as Optuna's GP sampler picks its starts; spreads them over the
         acquisition's modes) or "top" (the best by EI, which can put
-        every start in one mode; the default before 2026-12-18, bench/README.md).
+        every start in one mode; docs/bayesopt.md compares the two).
       local_steps: steps on the continuous columns per local search (per round).
       local_method: how the continuous columns are searched, always on their logit
         (which keeps iterates inside the box): "lbfgs-ladder" (default: L-BFGS whose
         step is the best of a ladder of step sizes evaluated at once,
         ``ladder.ladder_lbfgs``; no while loop, so the vmapped starts cost one batched
-        evaluation per step), "lbfgs" (optax's L-BFGS with its zoom line search, the
-        previous default) or "adam" (projected Adam in the unit cube with ``local_lr``;
-        measured: it stalled about 2e-3 from Hartmann6's optimum, L-BFGS reached 6e-5,
-        bench/README.md).
+        evaluation per step), "lbfgs" (optax's L-BFGS with its zoom line search) or
+        "adam" (projected Adam in the unit cube with ``local_lr``; it stalls short of
+        optima that L-BFGS reaches, docs/bayesopt.md).
       local_lr: [unit cube] initial Adam step (cosine decay to 1% of it; "adam" only).
       mixed_rounds: continuous/integer alternations when both kinds are present.
       int_grid: integer columns with more values than this are searched on an even

@@ -209,23 +209,3 @@ class Space:
         d = self.dims[i]
         a, b = _edges(d)
         return a, b, d.lo, d.hi, d.log
-
-
-def paper_lstm_space() -> Space:
-    """The paper's eight LSTM hyperparameters and ranges (Table II).
-
-    max_epochs [-], validation_frequency [iterations], gradient_threshold [-] (gradient
-    clipping norm), initial_learning_rate [-] (log), drop_period [epochs], drop_factor
-    [-], mini_batch_size [sequences], sequence_length [samples at the paper's 1 kHz; ``tune``
-    converts it to the data's rate, the same duration].
-    """
-    return Space((
-        Integer("max_epochs", 500, 700),
-        Integer("validation_frequency", 3, 10),
-        Real("gradient_threshold", 0.5, 1.5),
-        Real("initial_learning_rate", 0.001, 0.01, log=True),
-        Integer("drop_period", 100, 200),
-        Real("drop_factor", 0.2, 0.4),
-        Integer("mini_batch_size", 32, 128),
-        Integer("sequence_length", 5000, 10000),
-    ))

@@ -180,10 +180,10 @@ def _g(log, dt=0.01):
 
 def reproduce_figures(traj, res, out_dir):
     """The paper's Figs. 8-12, 16-17 from ``reproduce`` runs, plus sweep distributions."""
-    from jax4wis import closed_loop, metrics
+    from jax4wis import metrics, scenarios
 
     plt = _plt()
-    scen = closed_loop.paper_scenario()
+    scen = scenarios.paper_scenario()
     x_ref, y_ref = metrics.reference_path(scen.scene, float(scen.speed), 12.0)
     gs = {k: _g(v) for k, v in traj.items()}
     for est, name in (("ekf", "fig08_ekf_forces.png"), ("lstm", "fig09_lstm_forces.png")):

@@ -20,12 +20,11 @@ loss, out of memory, bad data) is recorded as failed with its reason; the search
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 
 from jax4wis import bayesopt as bo
-from jax4wis import training
+from jax4wis import rundir, training
 
 
 def quick_space() -> bo.Space:
@@ -44,7 +43,27 @@ def quick_space() -> bo.Space:
     ))
 
 
-SPACES = {"quick": quick_space, "paper": bo.paper_lstm_space}
+def paper_lstm_space() -> bo.Space:
+    """The paper's eight LSTM hyperparameters and ranges (Table II).
+
+    max_epochs [-], validation_frequency [iterations], gradient_threshold [-] (gradient
+    clipping norm), initial_learning_rate [-] (log), drop_period [epochs], drop_factor
+    [-], mini_batch_size [sequences], sequence_length [samples at the paper's 1 kHz;
+    ``train_config`` converts it to the data's rate, the same duration].
+    """
+    return bo.Space((
+        bo.Integer("max_epochs", 500, 700),
+        bo.Integer("validation_frequency", 3, 10),
+        bo.Real("gradient_threshold", 0.5, 1.5),
+        bo.Real("initial_learning_rate", 0.001, 0.01, log=True),
+        bo.Integer("drop_period", 100, 200),
+        bo.Real("drop_factor", 0.2, 0.4),
+        bo.Integer("mini_batch_size", 32, 128),
+        bo.Integer("sequence_length", 5000, 10000),
+    ))
+
+
+SPACES = {"quick": quick_space, "paper": paper_lstm_space}
 
 
 def train_config(params: dict, space: str, rate_hz: float, seed: int = 0,
@@ -80,15 +99,8 @@ def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
     os.makedirs(os.path.join(out_dir, "trials"), exist_ok=True)
     log_path = os.path.join(out_dir, "trials.jsonl")
     ident = {"data": training._data_identity(meta), "space": space_name, "seed": seed}
-    ident_path = os.path.join(out_dir, "tune_data.json")
-    if os.path.exists(ident_path):
-        with open(ident_path) as f:
-            old = json.load(f)
-        if old != json.loads(json.dumps(ident)):
-            raise ValueError(f"{out_dir} was tuned with {old}, not {ident}; use another --out")
-    else:
-        with open(ident_path, "w") as f:
-            json.dump(ident, f, indent=1)
+    rundir.check_identity(os.path.join(out_dir, "tune_data.json"), ident,
+                          "data set, space or seed", "use another --out")
     counter = {"i": 0}
     if os.path.exists(log_path):
         counter["i"] = len(bo.load_log(log_path)[1])
@@ -113,9 +125,9 @@ def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
         best = min(ok, key=lambda t: t.value)
         summary["best_trial"] = best.index
         cfg = train_config(best.params, space_name, rate, seed, base)
-        with open(os.path.join(out_dir, "best_config.json"), "w") as f:
-            json.dump({"params": best.params, "val_rmse_N": best.value,
-                       "train_config": cfg.to_json()}, f, indent=1)
+        rundir.write_json(os.path.join(out_dir, "best_config.json"),
+                          {"params": best.params, "val_rmse_N": best.value,
+                           "train_config": cfg.to_json()})
         src = os.path.join(out_dir, "trials", f"{best.index:03d}", "best")
         dst = os.path.join(out_dir, "best")
         if os.path.isdir(src):
@@ -124,6 +136,5 @@ def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
         bo.plot_trials(res.trials, os.path.join(out_dir, "bo_progress.png"),
                        title=f"GP-EI tuning of the LSTM ({space_name} space)",
                        ylabel="best validation RMSE [N]")
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    rundir.write_json(os.path.join(out_dir, "summary.json"), summary)
     return summary

@@ -8,14 +8,16 @@ temporary sibling, renamed at the end), so a failed run never leaves half a resu
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-import shutil
 import sys
 import time
 
-from jax4wis import fsutil, manoeuvres, units
+from jax4wis import manoeuvres, rundir, units
+from jax4wis.params import MU_NOMINAL
+
+#: the random stream of ``simulate --scenarios`` (``scenarios.sample``)
+SIMULATE_STREAM = 3
 
 
 class UsageError(Exception):
@@ -70,30 +72,6 @@ def _patch(s):
     return mu, x0, x1
 
 
-def _check_out(out, overwrite):
-    """``out`` as an absolute path, if it may be written (absent, empty or --overwrite)."""
-    out = os.path.abspath(out)
-    if os.path.exists(out):
-        if not os.path.isdir(out):
-            raise UsageError(f"--out {out} exists and is not a folder")
-        if os.listdir(out) and not overwrite:
-            raise UsageError(f"--out {out} already holds data; pass --overwrite to replace it")
-    return out
-
-
-@contextlib.contextmanager
-def _atomic_dir(out, overwrite):
-    """Yield a temporary folder that becomes ``out`` only if the body succeeds."""
-    out = _check_out(out, overwrite)
-    tmp = fsutil.temp_sibling(out)
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    fsutil.replace_folder(tmp, out)
-
-
 def _output_args(parser):
     parser.add_argument("--out", required=True, help="output folder (created; must be empty)")
     parser.add_argument("--overwrite", action="store_true",
@@ -115,7 +93,8 @@ def _build_parser():
                    help=f"one of: {', '.join(manoeuvres.NAMES)}")
     o.add_argument("--speed-kmh", type=_positive("speed"), default=80.0,
                    help="initial speed [km/h] (default 80)")
-    o.add_argument("--mu", type=_friction, default=0.85, help="road friction (default 0.85)")
+    o.add_argument("--mu", type=_friction, default=MU_NOMINAL,
+                   help=f"road friction (default {MU_NOMINAL:g})")
     o.add_argument("--patch", type=_patch, default=None, metavar="MU,X0,X1",
                    help="a full-width friction patch MU from X0 to X1 [m], e.g. 0.2,60,120")
     o.add_argument("--seconds", type=_positive("duration"), default=10.0,
@@ -189,8 +168,8 @@ def _build_parser():
     c.add_argument("--obstacle-x", type=_positive("obstacle distance"), default=60.0,
                    help="obstacle centre X [m] (default 60)")
     c.add_argument("--scenarios", type=_count, default=None,
-                   help="run N random scenarios instead (mu_low 0.1-0.85, patch start 20-70 m, "
-                   "length 20-60 m, speed 60-100 km/h, obstacle 50-80 m)")
+                   help="run N random scenarios instead (scenarios.SIMULATE: mu_low 0.1-0.85, "
+                   "patch start 20-70 m, length 20-60 m, speed 60-100 km/h, obstacle 50-80 m)")
     c.add_argument("--seed", type=int, default=0, help="seed of the random scenarios")
     _output_args(c)
 
@@ -259,7 +238,7 @@ def _build_parser():
         "closed loop (plant, estimator, APF, MPC with its QP differentiated implicitly, DYC), "
         "or by the GP-EI Bayesian optimiser on the same smooth metric (departure from the "
         "APF path, side-slip and effort), and report it before and after on as many held-out "
-        "scenarios. Both start from the shipped settings (mpc.TUNED, DYCConfig()) and search "
+        "scenarios. Both start from the shipped settings (mpc.TUNED, DYCGains()) and search "
         "a box of --range-factor either side in log space. Writes setup.json, "
         "scenarios.json, METHOD/history.jsonl (every evaluation, before the next), "
         "summary.json, tuning.png (metric against wall time) and report.md. The same "
@@ -349,12 +328,12 @@ def _host_devices(n):
 
 def _cmd_tune(a):
     _host_devices(a.host_devices)
-    from jax4wis import tune
+    from jax4wis.apps import tune_lstm
 
     if not os.path.isfile(os.path.join(a.data, "metadata.json")):
         raise UsageError(f"--data {a.data}: no metadata.json (not a `jax4wis generate` folder)")
     try:
-        s = tune.tune(a.data, a.out, a.trials, space=a.space, seed=a.seed,
+        s = tune_lstm.tune(a.data, a.out, a.trials, space=a.space, seed=a.seed,
                       progress=not a.no_progress)
     except ValueError as err:  # bad data set, or a resume with other settings
         raise UsageError(str(err)) from None
@@ -366,7 +345,7 @@ def _cmd_tune(a):
 
 
 def _cmd_tune_controller(a):
-    from jax4wis import controller_tuning as ct
+    from jax4wis.apps import tune_controller as ct
 
     if not a.range_factor > 1.0:
         raise UsageError(f"--range-factor must be > 1, got {a.range_factor:g}")
@@ -388,7 +367,7 @@ def _cmd_tune_controller(a):
 
 def _cmd_reproduce(a):
     _host_devices(a.host_devices)
-    from jax4wis import reproduce
+    from jax4wis.apps import reproduce
 
     kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed}
     if a.sweep is not None:
@@ -412,7 +391,7 @@ def _cmd_reproduce(a):
             raise UsageError(f"--process-id must be in 0..{a.num_processes - 1} and "
                              f"--num-processes >= 1, got {a.process_id} of {a.num_processes}")
         if a.process_id == 0:
-            _check_out(a.out, a.overwrite)  # before the others wait on this one
+            rundir.check_out(a.out, a.overwrite)  # before the others wait on this one
         import jax
         jax.distributed.initialize(a.coordinator, num_processes=a.num_processes,
                                    process_id=a.process_id)
@@ -420,7 +399,7 @@ def _cmd_reproduce(a):
             reproduce.run(None, cfg, progress=False, log=lambda m: None)
             return 0
     t0 = time.perf_counter()
-    with _atomic_dir(a.out, a.overwrite) as tmp:
+    with rundir.atomic_folder(a.out, a.overwrite) as tmp:
         res = reproduce.run(tmp, cfg, progress=not a.no_progress,
                             log=lambda m: print(f"reproduce: {m}", flush=True))
     ps = res["paper_scene"]
@@ -435,7 +414,7 @@ def _cmd_reproduce(a):
 
 
 def _cmd_evaluate(a):
-    from jax4wis import ekf, training
+    from jax4wis import ekf, evaluation, training
     from jax4wis.params import VehicleParams
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
@@ -455,7 +434,7 @@ def _cmd_evaluate(a):
     if "ekf" in names:
         cfg = ekf.EKFConfig() if a.ekf_covariance == "paper" else ekf.EKFConfig.matched()
         try:
-            results["ekf"] = ekf.evaluate(VehicleParams(), cfg, a.data, scen, a.noise_case,
+            results["ekf"] = evaluation.evaluate_ekf(VehicleParams(), cfg, a.data, scen, a.noise_case,
                                           a.seed)
         except (ValueError, OSError) as err:
             raise UsageError(f"--data {a.data}: {err}") from None
@@ -475,7 +454,7 @@ def _cmd_evaluate(a):
           "its Table III (CarSim, one closed-loop run)")
     print(rmse_table(results))
     if a.out:
-        with _atomic_dir(a.out, a.overwrite) as tmp:
+        with rundir.atomic_folder(a.out, a.overwrite) as tmp:
             with open(os.path.join(tmp, "evaluation.json"), "w") as fh:
                 json.dump({"config": config, "results": results,
                            "paper_table_iii": PAPER_TABLE_III}, fh, indent=1)
@@ -504,8 +483,9 @@ def _cmd_simulate(a):
     import jax.numpy as jnp
     import numpy as np
 
-    from jax4wis import apf, closed_loop, dyc, ekf, metrics, mpc, plots
-    from jax4wis.params import RoadParams, VehicleParams
+    from jax4wis import closed_loop, dyc, ekf, metrics, mpc, scenarios
+    from jax4wis.apps import plots
+    from jax4wis.params import VehicleParams
 
     if a.patch[1] <= a.patch[0]:
         raise UsageError(f"--patch: end {a.patch[1]} must be beyond start {a.patch[0]}")
@@ -525,25 +505,13 @@ def _cmd_simulate(a):
     n = int(round(a.seconds / cfg.plant.control_dt))
     if n < 2:
         raise UsageError(f"--seconds {a.seconds} is shorter than two control steps")
-    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     if a.scenarios is None:
         specs = [{"mu_low": a.mu_low, "patch_x0_m": a.patch[0], "patch_x1_m": a.patch[1],
-                  "speed_kmh": a.speed_kmh, "obstacle_x_m": a.obstacle_x}]
+                  "speed_kmh": a.speed_kmh, "obstacle_x_m": a.obstacle_x, "noise_seed": a.seed}]
     else:
-        rng = np.random.default_rng(a.seed)
-        specs = []
-        for _ in range(a.scenarios):
-            x0 = float(rng.uniform(20, 70))
-            specs.append({"mu_low": float(rng.uniform(0.1, 0.85)), "patch_x0_m": x0,
-                          "patch_x1_m": x0 + float(rng.uniform(20, 60)),
-                          "speed_kmh": float(rng.uniform(60, 100)),
-                          "obstacle_x_m": float(rng.uniform(50, 80))})
-    scen = jax.tree.map(lambda *v: jnp.stack(v), *[closed_loop.Scenario(
-        road=RoadParams.patch(0.85, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
-        scene=apf.Scene(obstacle_x=f(sp["obstacle_x_m"])), speed=f(units.kmh(sp["speed_kmh"])),
-        noise_seed=jnp.asarray((a.seed * 100003 + i) % 2**31, jnp.int32))
-        for i, sp in enumerate(specs)])
-    with _atomic_dir(a.out, a.overwrite) as tmp:
+        specs = scenarios.sample(scenarios.SIMULATE, a.scenarios, a.seed, SIMULATE_STREAM)
+    scen = scenarios.batch(specs, noise_gain=1.0, dtype=jnp.float32)
+    with rundir.atomic_folder(a.out, a.overwrite) as tmp:
         run = jax.jit(jax.vmap(
             lambda sc: closed_loop.simulate(params, weights, sc, n, cfg, lstm_est)[1]))
         t0 = time.perf_counter()
@@ -567,6 +535,7 @@ def _cmd_simulate(a):
                   "mu_mode": a.mu_mode, "seconds": a.seconds, "seed": a.seed,
                   "noise_case": a.noise_case, "ekf_covariance": a.ekf_covariance,
                   "lstm": lstm_path,
+                  "ranges": None if a.scenarios is None else scenarios.SIMULATE.to_json(),
                   "loop": json.loads(json.dumps(dataclasses.asdict(cfg), default=str))}
         result = {"config": config, "runs": rows, "wall_s_including_compile": round(wall, 2)}
         ok_rows = [r for r in rows if r["metrics"] is not None]
@@ -591,7 +560,7 @@ def _cmd_simulate(a):
             noise = f", noise case {a.noise_case}" if a.noise_case else ""
             plots.closed_loop(g, sc0.scene, sc0.road, x_ref, y_ref, tmp, title=(
                 f"{a.controller}, {a.estimator} forces{noise}, {a.weights} weights, "
-                f"mu 0.85 -> {specs[0]['mu_low']:g} -> 0.85"))
+                f"mu {MU_NOMINAL:g} -> {specs[0]['mu_low']:g} -> {MU_NOMINAL:g}"))
             plots.forces(g, tmp, a.estimator + noise)
         with open(os.path.join(tmp, "results.json"), "w") as fh:
             json.dump(result, fh, indent=1)
@@ -610,7 +579,8 @@ def _cmd_open_loop(a):
     import jax.numpy as jnp
     import numpy as np
 
-    from jax4wis import plots, rollout, vehicle
+    from jax4wis import rollout, vehicle
+    from jax4wis.apps import plots
     from jax4wis.params import PlantConfig, RoadParams, VehicleParams
 
     amp_deg, period = manoeuvres.DEFAULTS[a.manoeuvre]
@@ -618,7 +588,7 @@ def _cmd_open_loop(a):
     period = period if a.period_s is None else a.period_s
     if abs(amp_deg) > 90:
         raise UsageError(f"--amplitude-deg must be within +-90 deg, got {amp_deg}")
-    with _atomic_dir(a.out, a.overwrite) as tmp:
+    with rundir.atomic_folder(a.out, a.overwrite) as tmp:
         params = VehicleParams()
         road = (RoadParams.patch(a.mu, *a.patch) if a.patch else RoadParams.uniform(a.mu))
         cfg = PlantConfig()
@@ -665,6 +635,7 @@ def _cmd_open_loop(a):
 
 def _cmd_generate(a):
     from jax4wis import datagen, loopdata
+    from jax4wis.params import PlantConfig
 
     if a.source == "closed-loop":
         if a.rate_hz is not None and a.rate_hz != loopdata.RATE_HZ:
@@ -673,13 +644,13 @@ def _cmd_generate(a):
         a.rate_hz = loopdata.RATE_HZ
     a.rate_hz = 1000.0 if a.rate_hz is None else a.rate_hz
     try:
-        datagen.config_for_rate(a.rate_hz)
+        PlantConfig.at_rate(a.rate_hz)
     except ValueError as e:
         raise UsageError(f"--rate-hz: {e}") from None
     if int(round(a.seconds * a.rate_hz)) < 1:
         raise UsageError(f"--seconds {a.seconds} at {a.rate_hz} Hz gives no sample")
     t0 = time.perf_counter()
-    with _atomic_dir(a.out, a.overwrite) as tmp:
+    with rundir.atomic_folder(a.out, a.overwrite) as tmp:
         if a.source == "closed-loop":
             meta = loopdata.generate(tmp, a.scenarios, a.seconds, a.seed,
                                      chunk=min(a.chunk, 64), progress=not a.no_progress)
@@ -698,8 +669,8 @@ def _cmd_generate(a):
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["train"]:  # its own parser (shared with train/train_lstm.py)
-        from jax4wis import train_cli
+    if argv[:1] == ["train"]:  # its own parser (``jax4wis.apps.train``)
+        from jax4wis.apps import train as train_cli
         return train_cli.main(argv[1:])
     parser = _build_parser()
     a = None
@@ -709,7 +680,7 @@ def main(argv=None):
                 "simulate": _cmd_simulate, "evaluate": _cmd_evaluate,
                 "reproduce": _cmd_reproduce, "tune": _cmd_tune,
                 "tune-controller": _cmd_tune_controller}[a.command](a)
-    except UsageError as e:
+    except (UsageError, rundir.OutputError) as e:
         msg = str(e)
         if not msg.startswith("jax4wis"):
             msg = f"jax4wis {getattr(a, 'command', '')}: error: {msg}".replace("  ", " ")

@@ -4,7 +4,7 @@ Steps (each a batched, compiled run):
 
 1. the LSTM: the shipped weights (``pretrained``), or closed-loop training data
    (``loopdata``) and ``training.train`` on it;
-2. the paper's scene (DESIGN.md section 7: 80 km/h, 10 s, mu 0.85 -> 0.2 -> 0.85, obstacle
+2. the paper's scene (docs/design.md section 7: 80 km/h, 10 s, mu 0.85 -> 0.2 -> 0.85, obstacle
    avoided by the APF) for every controller x estimator;
 3. the sensor-noise cases 1 and 2 (Tables V and VI) for the EKF and the LSTM, 4wisd-dyc;
 4. a sweep of random friction scenarios (low-mu 0.1-0.5, patch start and length, speed
@@ -31,13 +31,12 @@ import json
 import os
 import tempfile
 import time
-import zlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import closed_loop, dyc, metrics, mpc
+from jax4wis import closed_loop, dyc, metrics, mpc, scenarios, sharding
 from jax4wis.params import WHEELS, VehicleParams
 
 ESTIMATORS = ("none", "ekf", "lstm", "oracle")
@@ -61,7 +60,7 @@ class ReproduceConfig:
       epochs: LSTM training epochs (other hyperparameters: ``training.TrainConfig``),
         when ``bo_trials`` is 0.
       bo_trials, bo_space: > 0 tunes the LSTM's eight hyperparameters by GP-EI
-        (``jax4wis.tune``, space "quick" or "paper") and uses the best trial's estimator.
+        (``jax4wis.apps.tune_lstm``, space "quick" or "paper") and uses the best trial's estimator.
       pretrained: use the shipped LSTM instead of training one.
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
@@ -105,106 +104,41 @@ def _f(v):
 
 
 def paper_scene(seed=0, noise_gain=1.0):
-    return closed_loop.paper_scenario().replace(
+    return scenarios.paper_scenario().replace(
         noise_seed=jnp.asarray(seed, jnp.int32), noise_gain=_f(noise_gain))
+
+
+#: the random stream of the sweep's scenes (``scenarios.sample``)
+SWEEP_STREAM = 7
 
 
 def sweep_specs(n, seed):
     """Per-scenario settings of the Monte Carlo sweep (host-side, seeded)."""
-    return closed_loop.random_specs(n, seed, 7, mu_low=(0.1, 0.5), patch_start=(30.0, 70.0),
-                                    patch_length=(20.0, 60.0), speed_kmh=(60.0, 100.0),
-                                    obstacle_x=(50.0, 80.0))
+    return scenarios.sample(scenarios.SWEEP, n, seed, SWEEP_STREAM)
 
 
 def _scenario(sp, noise_gain=0.0):
-    return closed_loop.scenario_from_spec(sp, noise_gain, jnp.float32)
-
-
-def stack(scens):
-    return jax.tree.map(lambda *v: jnp.stack(v), *scens)
-
-
-def _mesh():
-    return jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
-
-
-def shard_batch(tree, n):
-    """Pad the leading axis of every leaf to a multiple of the device count and place it
-    sharded across all devices (a 1-D mesh over ``jax.devices()``, every host's under
-    ``jax.distributed``). Returns (tree, padded size).
-
-    Every process must pass the same host values (the scenario batch is drawn from the
-    seed, so it is): each one places only the shards of its own devices
-    (``jax.make_array_from_callback``), so no process holds device memory for another's.
-    """
-    devs = jax.devices()
-    m = -(-n // len(devs)) * len(devs)
-    if m != n:
-        tree = jax.tree.map(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], m - n, 0)]), tree)
-    if len(devs) > 1:
-        tree = _place(tree, jax.sharding.PartitionSpec("batch"))
-    return tree, m
-
-
-def _place(tree, spec):
-    """Every leaf as a global array over all devices with ``spec``, each process filling
-    only its own devices' shards from its host copy."""
-    sharding = jax.sharding.NamedSharding(_mesh(), spec)
-
-    def place(v):
-        v = np.asarray(v)
-        return jax.make_array_from_callback(v.shape, sharding, lambda idx: v[idx])
-
-    return jax.tree.map(place, tree)
-
-
-def replicate(tree):
-    """Every leaf as a global array replicated on all devices (the arguments shared by a
-    sharded batch, e.g. LSTM weights). Under ``jax.distributed`` the processes must hold
-    equal values: ``sync_from_first_process`` makes them so."""
-    if len(jax.devices()) == 1:
-        return tree
-    return _place(tree, jax.sharding.PartitionSpec())
-
-
-def sync_from_first_process(tree, what="LSTM"):
-    """Under ``jax.distributed``, process 0's values of ``tree`` on every process (one
-    process's floating-point results may differ from another's on other hardware, and a
-    sharded batch needs one set of weights). The structure (leaf shapes) must agree: it
-    is checked, and a mismatch names the fix."""
-    if jax.process_count() == 1 or tree is None:
-        return tree
-    from jax.experimental import multihost_utils
-
-    leaves, treedef = jax.tree.flatten(tree)
-    desc = repr((str(treedef), [(l.shape, str(l.dtype)) for l in leaves]))
-    sig = np.array([zlib.crc32(desc.encode())], np.int64)
-    sigs = np.asarray(multihost_utils.process_allgather(sig))
-    if not np.all(sigs == sigs.flat[0]):
-        raise RuntimeError(f"the processes built {what}s of different shapes; run with "
-                           "--pretrained under jax.distributed")
-    leaves = multihost_utils.broadcast_one_to_all([np.asarray(l) for l in leaves])
-    return jax.tree.unflatten(treedef, [np.asarray(l) for l in leaves])
-
-
-def to_host(tree):
-    """A (possibly sharded, possibly multi-host) result as NumPy arrays, whole on every
-    process (``process_allgather`` when other hosts hold shards)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-        return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
-    return jax.tree.map(np.asarray, tree)
+    return scenarios.from_spec(sp, noise_gain, jnp.float32)
 
 
 _RUNNERS = {}
 
 
+def loop_config(controller, estimator, noisy) -> closed_loop.LoopConfig:
+    """The loop settings of every reproduce run (module docstring)."""
+    return closed_loop.LoopConfig(controller=controller, estimator=estimator,
+                                  noise_case=1 if noisy else 0, stop_off_road=True,
+                                  dyc=dyc.DYCConfig(mu_mode="oracle"))
+
+
+#: [s] the control period every run uses
+CONTROL_DT = loop_config("4wisd-dyc", "oracle", False).plant.control_dt
+
+
 def runner(controller, estimator, n_steps, noisy):
     """A cached jitted, vmapped closed loop: (Scenario batch, LSTM estimator or None) ->
     Log batch (the estimator is an argument, so new weights of one shape reuse it)."""
-    cfg = closed_loop.LoopConfig(controller=controller, estimator=estimator,
-                                 noise_case=1 if noisy else 0, stop_off_road=True,
-                                 dyc=dyc.DYCConfig(mu_mode="oracle"))
+    cfg = loop_config(controller, estimator, noisy)
     key = (cfg, n_steps)
     if key not in _RUNNERS:
         params = VehicleParams()
@@ -215,10 +149,10 @@ def runner(controller, estimator, n_steps, noisy):
 
 def run_batch(controller, estimator, scens, n_steps, noisy=False, lstm_est=None):
     """Run a list of Scenarios as one sharded batch; returns the Log as NumPy, (B, T, ...)."""
-    batch, _ = shard_batch(stack(scens), len(scens))
-    est = replicate(lstm_est) if estimator == "lstm" else None
+    batch, _ = sharding.shard_batch(scenarios.stack(scens), len(scens))
+    est = sharding.replicate(lstm_est) if estimator == "lstm" else None
     logs = runner(controller, estimator, n_steps, noisy)(batch, est)
-    return jax.tree.map(lambda v: v[:len(scens)], to_host(logs))
+    return jax.tree.map(lambda v: v[:len(scens)], sharding.to_host(logs))
 
 
 def _take(log, i):
@@ -229,7 +163,8 @@ def _metrics(log, scen, seconds):
     ok = all(np.all(np.isfinite(np.asarray(v, np.float64))) for v in log)
     if not ok:
         return None
-    return metrics.compute(log, scen.scene, float(scen.speed), VehicleParams(), 0.01, seconds)
+    return metrics.compute(log, scen.scene, float(scen.speed), VehicleParams(), CONTROL_DT,
+                           seconds)
 
 
 def relative_error(rmse_p, rmse_n):
@@ -253,10 +188,10 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
                           controllers=("4wisd-dyc",), chunk=min(64, cfg.data_scenarios),
                           progress=progress)
     if cfg.bo_trials > 0:
-        from jax4wis import tune
+        from jax4wis.apps import tune_lstm
 
         log(f"tuning the LSTM: {cfg.bo_trials} GP-EI trials, {cfg.bo_space} space")
-        s = tune.tune(data, os.path.join(out_dir, "lstm-tune"), cfg.bo_trials,
+        s = tune_lstm.tune(data, os.path.join(out_dir, "lstm-tune"), cfg.bo_trials,
                       space=cfg.bo_space, seed=cfg.seed, progress=progress)
         if s.get("best_trial") is None:
             raise RuntimeError("every tuning trial failed; see lstm-tune/summary.json")
@@ -290,17 +225,17 @@ def run(out_dir, cfg: ReproduceConfig = ReproduceConfig(), progress=True, log=pr
 
 
 def _run(out_dir, cfg, progress, log, write):
-    from jax4wis import plots
+    from jax4wis.apps import plots
 
     os.makedirs(out_dir, exist_ok=True)
     t_start = time.perf_counter()
     timings = {}
-    n = int(round(cfg.seconds / 0.01))
+    n = int(round(cfg.seconds / CONTROL_DT))
     lstm_est, lstm_info = (None, None)
     if "lstm" in cfg.estimators:
         t0 = time.perf_counter()
         lstm_est, lstm_info = _lstm(cfg, out_dir, progress, log)
-        lstm_est = sync_from_first_process(lstm_est)
+        lstm_est = sharding.sync_from_first_process(lstm_est)
         timings["lstm_s"] = time.perf_counter() - t0
     specs = sweep_specs(cfg.sweep, cfg.seed)
     paper = {}        # (controller, estimator) -> metrics
@@ -313,7 +248,7 @@ def _run(out_dir, cfg, progress, log, write):
             if ctrl != "4wisd-dyc":
                 lg = run_batch(ctrl, est, [paper_scene(cfg.seed, 0.0)], n, False, lstm_est)
                 g = _take(lg, 0)
-                paper[ctrl, est] = _metrics(g, closed_loop.paper_scenario(), cfg.seconds)
+                paper[ctrl, est] = _metrics(g, scenarios.paper_scenario(), cfg.seconds)
                 traj[f"{ctrl}/{est}"] = g
             else:
                 noisy = est in ("ekf", "lstm")
@@ -322,14 +257,14 @@ def _run(out_dir, cfg, progress, log, write):
                 scens += [_scenario(sp, 1.0 if noisy else 0.0) for sp in specs]
                 lg = run_batch(ctrl, est, scens, n, noisy, lstm_est)
                 g = _take(lg, 0)
-                paper[ctrl, est] = _metrics(g, closed_loop.paper_scenario(), cfg.seconds)
+                paper[ctrl, est] = _metrics(g, scenarios.paper_scenario(), cfg.seconds)
                 traj[f"{ctrl}/{est}"] = g
                 if noisy:
                     noise[est] = {}
                     for case in (1, 2):
                         gc = _take(lg, case)
                         traj[f"{ctrl}/{est}/noise{case}"] = gc
-                        noise[est][case] = _metrics(gc, closed_loop.paper_scenario(),
+                        noise[est][case] = _metrics(gc, scenarios.paper_scenario(),
                                                     cfg.seconds)
                 k0 = len(gains)
                 sweep[est] = [_metrics(_take(lg, k0 + i), scens[k0 + i], cfg.seconds)
@@ -378,8 +313,12 @@ def _summary(ms, specs):
 
 
 def _results(cfg, paper, noise, sweep, specs, lstm_info):
+    loop = json.loads(json.dumps(dataclasses.asdict(loop_config("4wisd-dyc", "oracle", False)),
+                                 default=str))
     res = {"config": {**dataclasses.asdict(cfg), "mpc_weights": "tuned (Q 50, R 1)",
-                      "dyc_mu_mode": "oracle", "ekf_covariance": "paper"},
+                      "dyc_mu_mode": "oracle", "ekf_covariance": "paper",
+                      "loop": loop, "sweep_ranges": scenarios.SWEEP.to_json(),
+                      "sweep_stream": SWEEP_STREAM},
            "lstm": lstm_info,
            "paper_scene": {f"{c}/{e}": m for (c, e), m in paper.items()},
            "noise_cases": {}, "sweep": {}, "paper": PAPER}

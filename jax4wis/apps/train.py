@@ -1,4 +1,4 @@
-"""``jax4wis train`` (and ``train/train_lstm.py``): train the LSTM tire-force estimator.
+"""``jax4wis train``: train the LSTM tire-force estimator.
 
     jax4wis train --data data/train --out runs/lstm             # CPU-sized defaults
     jax4wis train --data data/train --out runs/paper --paper    # Table II values

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import manoeuvres, rollout, sensors, units, vehicle
+from jax4wis import manoeuvres, rollout, rundir, sensors, units, vehicle
 from jax4wis.params import PlantConfig, RoadParams, VehicleParams
 
 N_PATCHES = 2
@@ -148,6 +148,102 @@ def finite_rows(logs) -> np.ndarray:
     return ok
 
 
+class DataError(ValueError):
+    """A data set that cannot be read as one (the message names the file)."""
+
+
+def read_metadata(path) -> dict:
+    """A data set's ``metadata.json``, checked: present, JSON, this schema version."""
+    p = os.path.join(path, "metadata.json")
+    if not os.path.isfile(p):
+        raise DataError(f"{path}: not a data set (no metadata.json; an interrupted "
+                        "generation leaves none)")
+    try:
+        with open(p) as f:
+            meta = json.load(f)
+    except (OSError, ValueError) as e:
+        raise DataError(f"{p}: not readable as JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("schema_version") != sensors.SCHEMA_VERSION:
+        got = meta.get("schema_version") if isinstance(meta, dict) else None
+        raise DataError(f"{p}: schema {got}, expected {sensors.SCHEMA_VERSION}")
+    for k in ("shards", "channels", "samples_per_scenario", "scenarios_written", "rate_hz"):
+        if k not in meta:
+            raise DataError(f"{p}: no {k!r} entry (not a jax4wis data set)")
+    return meta
+
+
+def load_shard(path, meta, shard: int, group: str):
+    """One shard group's array (memory-mapped), checked against the metadata: a missing,
+    truncated or corrupt file, or one of another shape, is a ``DataError`` naming it."""
+    sh = meta["shards"][shard]
+    f = os.path.join(path, f"{sh['name']}.{group}.npy")
+    try:
+        a = np.load(f, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise DataError(f"{f}: not a readable array ({type(e).__name__}: {e}); the data set "
+                        "is damaged: generate it again") from None
+    want = (sh["scenarios"], meta["samples_per_scenario"], len(meta["channels"][group]))
+    if a.shape != want:
+        raise DataError(f"{f}: shape {a.shape}, the metadata says {want}; the data set is "
+                        "damaged: generate it again")
+    return a
+
+
+def check_data_set(path) -> dict:
+    """Read the metadata and open every shard (headers and sizes only): a data set that
+    would fail part-way through a long job fails here. Returns the metadata."""
+    meta = read_metadata(path)
+    for i in range(len(meta["shards"])):
+        for g in meta["channels"]:
+            load_shard(path, meta, i, g)
+    return meta
+
+
+class ShardProgress:
+    """What a generation has written so far, kept in ``out_dir/progress.json`` after
+    every shard, so that a killed run goes on from the next shard. A non-empty
+    ``out_dir`` (hidden files aside) must hold the progress of the same generation
+    (``identity``: every setting that decides the bytes)."""
+
+    FILE = "progress.json"
+
+    def __init__(self, out_dir, identity: dict):
+        if not os.path.isdir(out_dir):
+            raise ValueError(f"out_dir: must be an existing folder, got {out_dir!r}")
+        self.path = os.path.join(out_dir, self.FILE)
+        self.identity = json.loads(json.dumps(identity))
+        self.state = {"identity": self.identity, "chunks_done": 0, "shards": [], "dropped": [],
+                      "table": None, "n_written": 0}
+        if [n for n in os.listdir(out_dir) if not n.startswith(".")]:
+            try:
+                with open(self.path) as f:
+                    old = json.load(f)
+            except (OSError, ValueError):
+                old = None
+            if not isinstance(old, dict) or old.get("identity") != self.identity:
+                raise ValueError(f"out_dir: must be an empty folder or an interrupted "
+                                 f"generation of the same data set, got {out_dir!r}")
+            self.state = old
+
+    def __getattr__(self, k):
+        if k in ("chunks_done", "shards", "dropped", "table", "n_written"):
+            return self.state[k]
+        raise AttributeError(k)
+
+    def add(self, shard_table, dropped, n_written):
+        """Record one more chunk (its shard already written) and save the progress."""
+        st = self.state
+        st["table"] = shard_table if st["table"] is None else {
+            k: st["table"][k] + shard_table[k] for k in st["table"]}
+        st["dropped"] = st["dropped"] + dropped
+        st["n_written"] += n_written
+        st["chunks_done"] += 1
+        rundir.write_json(self.path, st)
+
+    def finish(self):
+        os.remove(self.path)
+
+
 def write_shard(out_dir, shards, logs, ok):
     """Write the rows ``ok`` of each logged group as the next shard (``.npy`` per group),
     append its entry to ``shards``; returns the number of scenarios written."""
@@ -160,7 +256,8 @@ def write_shard(out_dir, shards, logs, ok):
 
 def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
              params: VehicleParams | None = None, progress=True, batch_fn=None):
-    """Generate a data set into ``out_dir`` (which must exist and be empty).
+    """Generate a data set into ``out_dir`` (which must exist and be empty, or hold an
+    interrupted run of the same generation: it goes on from the next shard).
 
     Runs ``chunk`` scenarios per compiled call (the last chunk is padded, so one
     program serves all) and writes one shard per chunk, so memory stays bounded by
@@ -172,8 +269,6 @@ def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
     """
     from tqdm import tqdm
 
-    if not os.path.isdir(out_dir) or os.listdir(out_dir):
-        raise ValueError(f"out_dir: must be an existing empty folder, got {out_dir!r}")
     if n_scenarios < 1:
         raise ValueError(f"scenarios: must be >= 1, got {n_scenarios}")
     if not seconds > 0:
@@ -183,27 +278,31 @@ def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
     if n_steps < 1:
         raise ValueError(f"seconds x rate gives no sample: {seconds} s at {rate_hz} Hz")
     chunk = max(1, min(chunk, n_scenarios))
-    batch = batch_fn or make_batch_fn(params, n_steps, cfg)
     params = VehicleParams() if params is None else params
+    prog = ShardProgress(out_dir, {"source": "open-loop", "scenarios": int(n_scenarios),
+                                   "seconds": float(seconds), "rate_hz": float(rate_hz),
+                                   "seed": int(seed), "chunk": chunk,
+                                   "params": _params_json(params)})
+    batch = batch_fn or make_batch_fn(params, n_steps, cfg)
     root = jax.random.key(seed)
-    shards, dropped, table = [], [], None
-    n_written = 0
-    bar = tqdm(total=n_scenarios, desc="generate", unit="scen", disable=not progress)
-    for c0 in range(0, n_scenarios, chunk):
+    starts = range(0, n_scenarios, chunk)
+    bar = tqdm(total=n_scenarios, initial=min(prog.chunks_done * chunk, n_scenarios),
+               desc="generate", unit="scen", disable=not progress)
+    for c0 in starts[prog.chunks_done:]:
         idx = np.arange(c0, c0 + chunk)
         keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(idx % n_scenarios))
         scen, logs = batch(keys)
         logs = {k: np.asarray(v, np.float32) for k, v in logs.items()}
         real = idx < n_scenarios
         ok = finite_rows(logs) & real
-        for i in idx[real & ~ok]:
-            dropped.append({"index": int(i), "seed": int(seed)})
+        dropped = [{"index": int(i), "seed": int(seed)} for i in idx[real & ~ok]]
         t = case_table(jax.tree.map(lambda a: np.asarray(a)[ok], scen._replace(key=None)))
         t["index"] = idx[ok].tolist()
-        table = t if table is None else {k: table[k] + t[k] for k in table}
-        n_written += write_shard(out_dir, shards, logs, ok)
+        n = write_shard(out_dir, prog.shards, logs, ok)
+        prog.add(t, dropped, n)
         bar.update(int(real.sum()))
     bar.close()
+    shards, dropped, table, n_written = prog.shards, prog.dropped, prog.table, prog.n_written
     meta = {
         "schema_version": sensors.SCHEMA_VERSION,
         "seed": int(seed), "seconds": float(seconds), "rate_hz": float(rate_hz),
@@ -217,6 +316,7 @@ def generate(out_dir, n_scenarios, seconds, rate_hz, seed, chunk=128,
     }
     with open(os.path.join(out_dir, "metadata.json"), "w") as f:
         json.dump(meta, f, indent=1, sort_keys=True)
+    prog.finish()
     return meta
 
 
@@ -245,11 +345,7 @@ class WindowLoader:
     def __init__(self, path, window, batch_size, stride=None,
                  input_channels=sensors.IMU_CHANNELS, target_channels=sensors.GROUPS["forces"],
                  scenarios=None, shuffle=True, seed=0, drop_last=True):
-        with open(os.path.join(path, "metadata.json")) as f:
-            self.meta = json.load(f)
-        if self.meta.get("schema_version") != sensors.SCHEMA_VERSION:
-            raise ValueError(f"{path}: schema {self.meta.get('schema_version')}, "
-                             f"expected {sensors.SCHEMA_VERSION}")
+        self.meta = read_metadata(path)
         t = self.meta["samples_per_scenario"]
         if not 1 <= window <= t:
             raise ValueError(f"window must be in [1, {t}] samples, got {window}")
@@ -281,9 +377,7 @@ class WindowLoader:
     def _array(self, shard, group):
         k = (shard, group)
         if k not in self._arrays:
-            name = self.meta["shards"][shard]["name"]
-            path = os.path.join(self._root, f"{name}.{group}.npy")
-            self._arrays[k] = np.load(path, mmap_mode="r")
+            self._arrays[k] = load_shard(self._root, self.meta, shard, group)
         return self._arrays[k]
 
     def __len__(self):

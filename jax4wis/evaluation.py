@@ -3,14 +3,11 @@
 
 from __future__ import annotations
 
-import json
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import ekf, sensors
+from jax4wis import datagen, ekf, sensors
 from jax4wis.params import WHEELS, VehicleParams
 
 
@@ -31,8 +28,8 @@ def _batched_ekf(cfg: ekf.EKFConfig, dt: float, noise_case: int):
     return _RUNS[k]
 
 
-def evaluate_ekf(params: VehicleParams, cfg: ekf.EKFConfig, data_dir, scenarios=None, noise_case=0,
-             seed=0, batch=64) -> dict:
+def evaluate_ekf(params: VehicleParams, cfg: ekf.EKFConfig, data_dir, scenarios=None,
+                 noise_case=0, seed=0, batch=64) -> dict:
     """Per-wheel force RMSE (eq. 57) of the EKF over whole records of a data set
     (``jax4wis generate``), each filtered from its first sample with the actual steer
     angles and motor torques as inputs; optional Table V noise (case 1 or 2), keyed by
@@ -40,12 +37,11 @@ def evaluate_ekf(params: VehicleParams, cfg: ekf.EKFConfig, data_dir, scenarios=
 
     Returns ``{"rmse_fx_N": {FL..RR}, "rmse_fy_N": {...}, "scenarios": n, "samples": T}``.
     """
-    with open(os.path.join(data_dir, "metadata.json")) as f:
-        meta = json.load(f)
+    meta = datagen.read_metadata(data_dir)
     if list(meta["channels"]["sensors"]) != list(sensors.CHANNELS):
-        raise ValueError(f"{data_dir}: sensor channels {meta['channels']['sensors']} are not "
+        raise datagen.DataError(f"{data_dir}: sensor channels {meta['channels']['sensors']} are not "
                          f"{list(sensors.CHANNELS)}")
-    rows = [(sh["name"], r) for sh in meta["shards"] for r in range(sh["scenarios"])]
+    rows = [(si, r) for si, sh in enumerate(meta["shards"]) for r in range(sh["scenarios"])]
     scenarios = list(range(len(rows))) if scenarios is None else [int(s) for s in scenarios]
     bad = [s for s in scenarios if not 0 <= s < len(rows)]
     if not scenarios or bad:
@@ -58,11 +54,10 @@ def evaluate_ekf(params: VehicleParams, cfg: ekf.EKFConfig, data_dir, scenarios=
         truth_cols.index(f"torque_{w}") for w in WHEELS]
     arrays = {}
 
-    def load(name, group):
-        if (name, group) not in arrays:
-            arrays[name, group] = np.load(os.path.join(data_dir, f"{name}.{group}.npy"),
-                                          mmap_mode="r")
-        return arrays[name, group]
+    def load(shard, group):
+        if (shard, group) not in arrays:
+            arrays[shard, group] = datagen.load_shard(data_dir, meta, shard, group)
+        return arrays[shard, group]
 
     se = np.zeros(8)
     count = 0

@@ -88,12 +88,11 @@ def _table(scen, w, controllers):
 
 def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTROLLERS,
              chunk=64, progress=True):
-    """Write a closed-loop data set into ``out_dir`` (existing, empty); see the module
-    docstring. Non-finite scenarios are dropped and listed. Returns the metadata dict."""
+    """Write a closed-loop data set into ``out_dir`` (existing and empty, or holding an
+    interrupted run of the same generation, which goes on from the next shard); see the
+    module docstring. Non-finite scenarios are dropped and listed. Returns the metadata dict."""
     from tqdm import tqdm
 
-    if not os.path.isdir(out_dir) or os.listdir(out_dir):
-        raise ValueError(f"out_dir: must be an existing empty folder, got {out_dir!r}")
     if n_scenarios < 1:
         raise ValueError(f"scenarios: must be >= 1, got {n_scenarios}")
     bad = [c for c in controllers if c not in closed_loop.CONTROLLERS]
@@ -103,11 +102,16 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
     if n_steps < 1:
         raise ValueError(f"seconds: {seconds} s gives no sample at {RATE_HZ:g} Hz")
     chunk = max(1, min(chunk, n_scenarios))
+    prog = datagen.ShardProgress(out_dir, {
+        "source": "closed-loop", "scenarios": int(n_scenarios), "seconds": float(seconds),
+        "seed": int(seed), "controllers": list(controllers), "chunk": chunk,
+        "ranges": scenarios.LOOP_DATA.to_json()})
     specs, wspecs = sample(n_scenarios, seed)
-    shards, dropped, table, n_written = [], [], None, 0
-    bar = tqdm(total=n_scenarios, desc="generate (closed loop)", unit="scen",
-               disable=not progress)
+    bar = tqdm(total=n_scenarios, initial=min(prog.chunks_done * chunk, n_scenarios),
+               desc="generate (closed loop)", unit="scen", disable=not progress)
     for ci, c0 in enumerate(range(0, n_scenarios, chunk)):
+        if ci < prog.chunks_done:
+            continue
         controller = controllers[ci % len(controllers)]
         idx = np.arange(c0, c0 + chunk)
         # a short last chunk is padded with runs from the start (one compiled shape)
@@ -119,15 +123,16 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
         logs = {k: np.asarray(v, np.float32) for k, v in logs.items()}
         real = idx < n_scenarios
         ok = datagen.finite_rows(logs) & real
-        for i in idx[real & ~ok]:
-            dropped.append({"index": int(i), "seed": int(seed), "controller": controller})
+        dropped = [{"index": int(i), "seed": int(seed), "controller": controller}
+                   for i in idx[real & ~ok]]
         pick = lambda t: jax.tree.map(lambda a: np.asarray(a)[ok], t)  # noqa: E731
         t = _table(pick(scen), pick(w), [controller] * int(ok.sum()))
         t["index"] = idx[ok].tolist()
-        table = t if table is None else {k: table[k] + t[k] for k in table}
-        n_written += datagen.write_shard(out_dir, shards, logs, ok)
+        n = datagen.write_shard(out_dir, prog.shards, logs, ok)
+        prog.add(t, dropped, n)
         bar.update(int(real.sum()))
     bar.close()
+    shards, dropped, table, n_written = prog.shards, prog.dropped, prog.table, prog.n_written
     meta = {
         "schema_version": sensors.SCHEMA_VERSION, "source": "closed-loop",
         "controllers": list(controllers), "estimator": "oracle",
@@ -141,4 +146,5 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
     }
     with open(os.path.join(out_dir, "metadata.json"), "w") as f:
         json.dump(meta, f, indent=1, sort_keys=True)
+    prog.finish()
     return meta

@@ -9,8 +9,13 @@ leaves half a result.
   line (a crash mid-write) is dropped on reading (``read_jsonl``).
 - A resumable run stores what it was started with (``check_identity``); a resume with
   other settings is refused, naming what differs.
-- ``check_out``: an output folder may be written if it is absent or empty, or with
-  ``overwrite``.
+- What ``--out`` may be (``check_out``): absent or empty; with ``overwrite``, a folder
+  this project wrote (it holds the ``MARKER`` file); never the current folder or one
+  that contains it, never an input of the same command or a folder holding one.
+- A killed run leaves its temporary folder behind; the next run beside it removes it
+  (the folder's name carries the owner's process id), or, for a resumable one
+  (``atomic_folder(resume=...)``), takes it over and goes on.
+- Folders are created with the user's umask (``mkdtemp`` alone makes them 0700).
 """
 
 from __future__ import annotations
@@ -24,14 +29,90 @@ import warnings
 
 import numpy as np
 
+#: the file that marks a folder as written by this project (``--overwrite`` replaces only
+#: such folders)
+MARKER = ".jax4wis-run"
+_RESUME = ".resume.json"   # in a resumable temporary folder: what it is the output of
+
+
+def _umask() -> int:
+    u = os.umask(0o022)
+    os.umask(u)
+    return u
+
+
+def _apply_umask(path):
+    os.chmod(path, 0o777 & ~_umask())
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # another user's process
+        return True
+    return True
+
+
+def _temp_prefix(path) -> str:
+    return ".tmp-" + os.path.basename(path) + "-"
+
+
+def stale_temp_folders(path) -> list:
+    """Temporary siblings of ``path`` left by runs that were killed: ``.tmp-<name>-<pid>-*``
+    whose process no longer exists, and ``*.old`` trash of an interrupted swap."""
+    path = os.path.abspath(path)
+    parent, prefix = os.path.dirname(path), _temp_prefix(path)
+    out = []
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return out
+    for n in names:
+        if not n.startswith(prefix):
+            continue
+        full = os.path.join(parent, n)
+        if n.endswith(".old"):
+            out.append(full)
+            continue
+        pid = n[len(prefix):].split("-", 1)[0]
+        if pid.isdigit() and not _pid_alive(int(pid)):
+            out.append(full)
+    return out
+
 
 def temp_sibling(path) -> str:
     """A new empty temporary folder beside ``path`` (same filesystem, so renames are
-    atomic); the parent is created if needed."""
+    atomic), named with this process's id, mode from the umask; the parent is created if
+    needed. Temporary folders of killed runs beside ``path`` are removed first."""
     path = os.path.abspath(path)
     parent = os.path.dirname(path)
     os.makedirs(parent, exist_ok=True)
-    return tempfile.mkdtemp(prefix=".tmp-" + os.path.basename(path) + "-", dir=parent)
+    for old in stale_temp_folders(path):
+        shutil.rmtree(old, ignore_errors=True)
+    tmp = tempfile.mkdtemp(prefix=f"{_temp_prefix(path)}{os.getpid()}-", dir=parent)
+    _apply_umask(tmp)
+    return tmp
+
+
+def _adopt(path, resume: dict):
+    """A killed run's temporary folder for ``path`` made with the same ``resume``
+    settings, renamed as this process's, or None."""
+    want = json.loads(json.dumps(resume))
+    for old in stale_temp_folders(path):
+        try:
+            with open(os.path.join(old, _RESUME)) as f:
+                if json.load(f) != want:
+                    continue
+        except (OSError, ValueError):
+            continue
+        new = tempfile.mkdtemp(prefix=f"{_temp_prefix(os.path.abspath(path))}{os.getpid()}-",
+                               dir=os.path.dirname(os.path.abspath(path)))
+        os.rmdir(new)
+        os.rename(old, new)
+        return new
+    return None
 
 
 def replace_folder(tmp, path):
@@ -50,28 +131,114 @@ class OutputError(ValueError):
     """An output folder that may not be written (the message names why)."""
 
 
-def check_out(out, overwrite: bool) -> str:
-    """``out`` as an absolute path, if it may be written: absent, empty, or ``overwrite``."""
+def _inside(a, b) -> bool:
+    """``a`` is ``b`` or lies inside it (real paths)."""
+    a, b = os.path.realpath(a), os.path.realpath(b)
+    return a == b or a.startswith(b.rstrip(os.sep) + os.sep)
+
+
+def is_ours(folder, legacy=()) -> bool:
+    """``folder`` was written by this project: it holds ``MARKER`` (or one of the
+    ``legacy`` files that run folders of earlier versions hold)."""
+    return any(os.path.isfile(os.path.join(folder, n)) for n in (MARKER, *legacy))
+
+
+def mark(folder, command: str) -> None:
+    """Write ``MARKER`` into ``folder`` (``command``: which command made it)."""
+    write_json(os.path.join(folder, MARKER), {"format": "jax4wis-run/1", "command": command})
+
+
+def _check_place(out, inputs, flag):
+    cwd = os.getcwd()
+    if _inside(cwd, out):
+        raise OutputError(f"{flag} {out} is the current folder or contains it; name a new "
+                          "folder")
+    for name, p in inputs:
+        if p is not None and os.path.exists(p) and _inside(p, out):
+            raise OutputError(f"{flag} {out} is, or holds, {name} {os.path.abspath(p)}, an "
+                              "input of this command; name another folder")
+
+
+def _check_parent(out, flag):
+    """``out`` can be made: the nearest existing folder above it is a folder in which a
+    folder can be created (tried, and removed at once), so a job fails before its work,
+    not after."""
+    p = os.path.dirname(out)
+    while not os.path.exists(p):
+        p = os.path.dirname(p)
+    if not os.path.isdir(p):
+        raise OutputError(f"{flag} {out} cannot be made: {p} is a file")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".jax4wis-probe-", dir=p))
+    except OSError as e:
+        raise OutputError(f"{flag} {out} cannot be made in {p}: {e.strerror}") from None
+
+
+def check_out(out, overwrite: bool, inputs=(), flag="--out") -> str:
+    """``out`` as an absolute path if it may be written, else ``OutputError``: absent or
+    empty; with ``overwrite``, a folder this project wrote (``MARKER``); never the
+    current folder or one holding it, never an input (``inputs``: (flag, path) pairs)
+    or a folder holding one."""
     out = os.path.abspath(out)
+    _check_place(out, inputs, flag)
+    _check_parent(out, flag)
     if os.path.exists(out):
         if not os.path.isdir(out):
-            raise OutputError(f"--out {out} exists and is not a folder")
-        if os.listdir(out) and not overwrite:
-            raise OutputError(f"--out {out} already holds data; pass --overwrite to replace it")
+            raise OutputError(f"{flag} {out} exists and is not a folder")
+        if os.listdir(out):
+            if not overwrite:
+                raise OutputError(f"{flag} {out} already holds data; pass --overwrite to "
+                                  "replace it")
+            if not is_ours(out):
+                raise OutputError(f"{flag} {out} was not written by jax4wis (no {MARKER} "
+                                  "file); --overwrite replaces only such folders")
+    return out
+
+
+def open_run_folder(out, command: str, inputs=(), legacy=(), flag="--out") -> str:
+    """A resumable run folder (``train``, ``tune``, ``tune-controller``): created and
+    marked if absent or empty; an existing one must be this project's (``is_ours``);
+    never the current folder or one holding it, nor an input. Returns its absolute path."""
+    out = os.path.abspath(out)
+    _check_place(out, inputs, flag)
+    _check_parent(out, flag)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise OutputError(f"{flag} {out} exists and is not a folder")
+    if os.path.isdir(out) and os.listdir(out) and not is_ours(out, legacy):
+        raise OutputError(f"{flag} {out} holds files jax4wis did not write; name a new or "
+                          "empty folder")
+    if not os.path.isdir(out):
+        parent = os.path.dirname(out)
+        os.makedirs(parent, exist_ok=True)
+        os.mkdir(out)
+    if not os.path.isfile(os.path.join(out, MARKER)):
+        mark(out, command)
     return out
 
 
 @contextlib.contextmanager
-def atomic_folder(out, overwrite: bool):
-    """Yield a temporary folder that becomes ``out`` only if the body succeeds (checked
-    by ``check_out`` first); on any exception it is removed and ``out`` is untouched."""
-    out = check_out(out, overwrite)
-    tmp = temp_sibling(out)
+def atomic_folder(out, overwrite: bool, inputs=(), command: str = "jax4wis",
+                  resume: dict | None = None):
+    """Yield a temporary folder that becomes ``out`` (marked as this project's) only if
+    the body succeeds; ``check_out`` first. On an exception the temporary folder is
+    removed and ``out`` is untouched, except with ``resume`` (the settings that make the
+    output): then an interrupted or killed run's folder is kept, and the next run with
+    the same settings takes it over (the body finds what it holds and goes on)."""
+    out = check_out(out, overwrite, inputs)
+    tmp = _adopt(out, resume) if resume is not None else None
+    if tmp is None:
+        tmp = temp_sibling(out)
+        if resume is not None:
+            write_json(os.path.join(tmp, _RESUME), resume)
     try:
         yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException as e:
+        if resume is None or not isinstance(e, KeyboardInterrupt):
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if resume is not None:
+        os.remove(os.path.join(tmp, _RESUME))
+    mark(tmp, command)
     replace_folder(tmp, out)
 
 

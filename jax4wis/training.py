@@ -217,17 +217,17 @@ def _sequences(data_dir, scenarios, config, batch):
         yield x, y, n
 
 
+class ResumeError(ValueError):
+    """A run folder that cannot be resumed (``reason``: why; the message adds the remedy
+    in the library's terms, a command line adds its own flags)."""
+
+    def __init__(self, reason, remedy="use another out_dir, or resume=False to start over"):
+        super().__init__(f"{reason}; {remedy}")
+        self.reason = reason
+
+
 def _metadata(data_dir):
-    p = os.path.join(data_dir, "metadata.json")
-    if not os.path.isfile(p):
-        raise ValueError(f"{data_dir}: not a data set (no metadata.json; an interrupted "
-                         f"generation leaves none)")
-    with open(p) as f:
-        meta = json.load(f)
-    if meta.get("schema_version") != sensors.SCHEMA_VERSION:
-        raise ValueError(f"{p}: schema {meta.get('schema_version')}, expected "
-                         f"{sensors.SCHEMA_VERSION}")
-    return meta
+    return datagen.read_metadata(data_dir)
 
 
 def _check_rate(meta, config, data_dir):
@@ -362,8 +362,7 @@ def _load_state(out_dir, template):
     except FileNotFoundError as e:
         raise FileNotFoundError(f"{d}: incomplete training state ({e.filename} missing)") from None
     except Exception as e:
-        raise ValueError(f"{d}: corrupt training state ({e}); start over with resume=False "
-                         f"or a new out_dir") from None
+        raise ResumeError(f"{d}: corrupt training state ({e})") from None
     return state, pos
 
 
@@ -419,7 +418,7 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
     if max_seconds is not None and not max_seconds >= 0:
         raise ValueError(f"max_seconds: must be >= 0, got {max_seconds}")
     net = cfg.lstm
-    meta = _metadata(data_dir)
+    meta = datagen.check_data_set(data_dir)  # before anything is written to out_dir
     _check_rate(meta, net, data_dir)
     t_len = meta["samples_per_scenario"]
     if t_len < cfg.sequence_length:
@@ -447,8 +446,7 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
         with open(cfg_path) as f:
             old = json.load(f)
         if old != ident:
-            raise ValueError(f"{out_dir}: holds a run with another config or data set; "
-                             f"use a new out_dir or resume=False")
+            raise ResumeError(f"{out_dir}: holds a run with another config or data set")
         if os.path.exists(summary_path) and has_state:
             with open(os.path.join(out_dir, "state", "position.json")) as f:
                 if json.load(f).get("finished"):

@@ -17,9 +17,9 @@ def _run(capsys, *argv):
 
 @pytest.mark.parametrize("argv,needle", [
     (["open-loop", "--manoeuvre", "slalom"], "valid: step, ramp, sine-dwell"),
-    (["open-loop", "--manoeuvre", "step", "--speed-kmh", "0"], "speed must be > 0"),
-    (["open-loop", "--manoeuvre", "step", "--speed-kmh", "-10"], "speed must be > 0"),
-    (["open-loop", "--manoeuvre", "step", "--seconds", "0"], "duration must be > 0"),
+    (["open-loop", "--manoeuvre", "step", "--speed-kmh", "0"], "speed must be in (0, 250] km/h"),
+    (["open-loop", "--manoeuvre", "step", "--speed-kmh", "-10"], "speed must be in (0, 250] km/h"),
+    (["open-loop", "--manoeuvre", "step", "--seconds", "0"], "duration must be in (0, 3600] s"),
     (["open-loop", "--manoeuvre", "step", "--mu", "0"], "friction must be in (0, 1.5]"),
     (["open-loop", "--manoeuvre", "step", "--mu", "1.6"], "friction must be in (0, 1.5]"),
     (["open-loop", "--manoeuvre", "step", "--patch", "0.2,50,10"], "X1 must be beyond"),
@@ -27,7 +27,7 @@ def _run(capsys, *argv):
     (["open-loop", "--manoeuvre", "step", "--torque-amp", "inf"], "must be finite"),
     (["open-loop", "--manoeuvre", "step", "--amplitude-deg", "120"], "within +-90 deg"),
     (["generate", "--scenarios", "0", "--seconds", "1"], "must be >= 1"),
-    (["generate", "--scenarios", "2", "--seconds", "-1"], "duration must be > 0"),
+    (["generate", "--scenarios", "2", "--seconds", "-1"], "duration must be in (0, 3600] s"),
     (["generate", "--scenarios", "2", "--seconds", "1", "--rate-hz", "300"], "divide"),
     (["simulate", "--seconds", "0.004"], "shorter than two control steps"),
 ])
@@ -48,9 +48,15 @@ def test_output_folder_with_data_is_refused_unless_overwrite(capsys, tmp_path):
     code, _, err = _run(capsys, *argv)
     assert code == 2 and "--overwrite" in err and len(err.strip().splitlines()) == 1
     assert (out / "keep.txt").read_text() == "precious"
+    # --overwrite replaces only a folder jax4wis wrote
+    code, _, err = _run(capsys, *argv, "--overwrite")
+    assert code == 2 and "not written by jax4wis" in err
+    assert (out / "keep.txt").read_text() == "precious"
+    (out / "keep.txt").unlink()
+    code, stdout, _ = _run(capsys, *argv)
+    assert code == 0 and "2 scenarios" in stdout
     code, stdout, _ = _run(capsys, *argv, "--overwrite")
     assert code == 0 and "2 scenarios" in stdout
-    assert not (out / "keep.txt").exists()
     meta = json.loads((out / "metadata.json").read_text())
     assert meta["scenarios_written"] == 2
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".tmp")]
@@ -185,3 +191,22 @@ def test_evaluate_prints_table_iii_and_its_ekf_rmse_is_rederived(capsys, tmp_pat
     np.testing.assert_allclose(got, rmse, rtol=1e-4)
     code, _, err = _run(capsys, "evaluate", "--data", held_out, "--estimators", "ukf")
     assert code == 2 and "--estimators" in err
+
+
+def test_a_run_that_goes_non_finite_exits_1_with_its_results(capsys, tmp_path, monkeypatch):
+    """A non-finite run is recorded (metrics null) and the command exits 1, not 0."""
+    import jax.numpy as jnp
+
+    from jax4wis import closed_loop
+
+    real = closed_loop.simulate
+
+    def nan_y(*a, **k):
+        c, log = real(*a, **k)
+        return c, log._replace(y=log.y * jnp.nan)
+    monkeypatch.setattr(closed_loop, "simulate", nan_y)
+    out = tmp_path / "o"
+    code, _, err = _run(capsys, "simulate", "--seconds", "0.1", "--out", str(out))
+    assert code == 1 and "non-finite" in err and len(err.strip().splitlines()) == 1, err
+    res = json.loads((out / "results.json").read_text())
+    assert res["runs"][0]["metrics"] is None

@@ -8,10 +8,14 @@ temporary sibling, renamed at the end), so a failed run never leaves half a resu
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import shutil
+import signal
 import sys
 import time
+import warnings
 
 from jax4wis import manoeuvres, rundir, units
 from jax4wis.params import MU_NOMINAL
@@ -48,6 +52,22 @@ def _positive(what):
     return _number(float, what, lambda v: 0 < v < float("inf"), "> 0")
 
 
+#: physical ranges of the command line's speeds and durations
+MAX_SPEED_KMH = 250.0
+MAX_SECONDS = 3600.0
+
+
+def _speed(s):
+    return _number(float, "speed", lambda v: 0 < v <= MAX_SPEED_KMH,
+                   f"in (0, {MAX_SPEED_KMH:g}] km/h")(s)
+
+
+def _duration(what="duration"):
+    return _number(float, what, lambda v: 0 < v <= MAX_SECONDS, f"in (0, {MAX_SECONDS:g}] s")
+
+
+#: seeds are 32-bit (JAX's and NumPy's keys)
+_seed = _number(int, "seed", lambda v: 0 <= v < 2**32, "in [0, 2^32)")
 _friction = _number(float, "friction", lambda v: 0.0 < v <= 1.5, "in (0, 1.5]")
 _finite = _number(float, "value", lambda v: abs(v) < float("inf"), "finite")
 _count = _number(int, "count", lambda v: v >= 1, ">= 1")
@@ -72,10 +92,59 @@ def _patch(s):
     return mu, x0, x1
 
 
-def _output_args(parser):
-    parser.add_argument("--out", required=True, help="output folder (created; must be empty)")
+def _output_args(parser, sized=True):
+    parser.add_argument("--out", required=True, help="output folder (created; must be absent "
+                        "or empty)")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing output folder")
+                        help="replace an output folder that jax4wis wrote (never the current "
+                        "folder, a folder holding it, or an input of the command)")
+    if sized:
+        parser.add_argument("--no-size-check", action="store_true",
+                            help="go on even if the estimated memory or disk need exceeds "
+                            "what is free")
+
+
+def _free_memory():
+    """[bytes] memory available (Linux /proc/meminfo), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def _free_disk(path):
+    """[bytes] free on the filesystem that would hold ``path``."""
+    p = os.path.abspath(path)
+    while not os.path.exists(p):
+        p = os.path.dirname(p)
+    return shutil.disk_usage(p).free
+
+
+def _gb(n):
+    return f"{n / 1e9:.3g} GB"
+
+
+def _check_size(a, what, disk=0.0, memory=0.0):
+    """Refuse a job whose estimated disk or memory need exceeds what is free (one line
+    with the estimate; ``--no-size-check`` goes on)."""
+    if getattr(a, "no_size_check", False):
+        return
+    free_d, free_m = _free_disk(a.out), _free_memory()
+    if disk > free_d:
+        raise UsageError(f"{what} needs about {_gb(disk)} of disk under {a.out}, {_gb(free_d)} "
+                         "free; make it smaller or pass --no-size-check")
+    if free_m is not None and memory > free_m:
+        raise UsageError(f"{what} needs about {_gb(memory)} of memory, {_gb(free_m)} "
+                         "available; make it smaller or pass --no-size-check")
+
+
+#: floats per control step of a closed-loop Log (closed_loop.Log's fields) and of the
+#: data sets' four groups (sensors.GROUPS); a factor for the copies a run holds at once
+_LOG_FLOATS, _DATA_FLOATS, _COPIES = 60, 45, 4
 
 
 def _build_parser():
@@ -91,13 +160,13 @@ def _build_parser():
                        "PNG plots and the configuration (config.json).")
     o.add_argument("--manoeuvre", type=_manoeuvre, required=True,
                    help=f"one of: {', '.join(manoeuvres.NAMES)}")
-    o.add_argument("--speed-kmh", type=_positive("speed"), default=80.0,
+    o.add_argument("--speed-kmh", type=_speed, default=80.0,
                    help="initial speed [km/h] (default 80)")
     o.add_argument("--mu", type=_friction, default=MU_NOMINAL,
                    help=f"road friction (default {MU_NOMINAL:g})")
     o.add_argument("--patch", type=_patch, default=None, metavar="MU,X0,X1",
                    help="a full-width friction patch MU from X0 to X1 [m], e.g. 0.2,60,120")
-    o.add_argument("--seconds", type=_positive("duration"), default=10.0,
+    o.add_argument("--seconds", type=_duration(), default=10.0,
                    help="duration [s] (default 10)")
     o.add_argument("--amplitude-deg", type=_finite, default=None,
                    help="front road-wheel steer amplitude [deg] (default per manoeuvre: "
@@ -109,7 +178,7 @@ def _build_parser():
                    help="rear steer as a fraction of front steer (default 0: front steering)")
     o.add_argument("--torque-amp", type=_finite, default=0.0,
                    help="per-wheel random multisine torque amplitude [N m] (default 0)")
-    o.add_argument("--seed", type=int, default=0, help="seed of the random multisines")
+    o.add_argument("--seed", type=_seed, default=0, help="seed of the random multisines")
     _output_args(o)
 
     g = sub.add_parser("generate", help="generate a batched training data set",
@@ -119,7 +188,7 @@ def _build_parser():
                        "shards of sensor signals, inputs and true tire forces with "
                        "metadata.json. Same seed, same bytes.")
     g.add_argument("--scenarios", type=_count, required=True, help="number of scenarios")
-    g.add_argument("--seconds", type=_positive("duration"), required=True,
+    g.add_argument("--seconds", type=_duration(), required=True,
                    help="duration of each scenario [s]")
     g.add_argument("--rate-hz", type=_positive("rate"), default=None,
                    help="sample rate of the data [Hz]; must divide the plant's 1000 Hz "
@@ -130,7 +199,7 @@ def _build_parser():
                    "0.1-0.85, 60-100 km/h, obstacle 40-100 m, MPC weights between tuned and "
                    "paper; controllers fws, 4wis, 4wisd-dyc in turn), the data an estimator "
                    "meets inside the loop")
-    g.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    g.add_argument("--seed", type=_seed, default=0, help="root seed (default 0)")
     g.add_argument("--chunk", type=_count, default=128,
                    help="scenarios per compiled call and per shard (default 128); bounds memory")
     _output_args(g)
@@ -160,8 +229,10 @@ def _build_parser():
                    help="MPC weights: paper (Q=1, R=1000) or tuned (Q=50, R=1)")
     c.add_argument("--mu-mode", choices=("nominal", "estimated", "oracle"), default="nominal",
                    help="friction the DYC's yaw-rate bound uses (default nominal 0.85)")
-    c.add_argument("--speed-kmh", type=_positive("speed"), default=80.0)
-    c.add_argument("--seconds", type=_positive("duration"), default=10.0)
+    c.add_argument("--speed-kmh", type=_speed, default=80.0,
+                   help="initial and target speed [km/h] (default 80)")
+    c.add_argument("--seconds", type=_duration(), default=10.0,
+                   help="duration [s] (default 10)")
     c.add_argument("--mu-low", type=_friction, default=0.2, help="patch friction (default 0.2)")
     c.add_argument("--patch", type=_finite, nargs=2, default=(45.0, 85.0), metavar=("X0", "X1"),
                    help="patch start and end [m] (default 45 85)")
@@ -170,7 +241,7 @@ def _build_parser():
     c.add_argument("--scenarios", type=_count, default=None,
                    help="run N random scenarios instead (scenarios.SIMULATE: mu_low 0.1-0.85, "
                    "patch start 20-70 m, length 20-60 m, speed 60-100 km/h, obstacle 50-80 m)")
-    c.add_argument("--seed", type=int, default=0, help="seed of the random scenarios")
+    c.add_argument("--seed", type=_seed, default=0, help="seed of the random scenarios")
     _output_args(c)
 
     r = sub.add_parser("reproduce", help="the paper's study end to end (the main job)",
@@ -193,9 +264,9 @@ def _build_parser():
                    help="use the shipped LSTM instead of training one")
     r.add_argument("--sweep", type=int, default=None,
                    help="sweep scenarios per estimator (default 256; --full 1024)")
-    r.add_argument("--seconds", type=_positive("duration"), default=10.0,
+    r.add_argument("--seconds", type=_duration(), default=10.0,
                    help="length of every run [s] (default 10, the paper's)")
-    r.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    r.add_argument("--seed", type=_seed, default=0, help="root seed (default 0)")
     _output_args(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.add_argument("--host-devices", type=int, default=None, metavar="N",
@@ -225,7 +296,7 @@ def _build_parser():
     t.add_argument("--out", required=True, metavar="RUN", help="run folder (created or resumed)")
     t.add_argument("--trials", type=_count, required=True, help="total number of trials")
     t.add_argument("--space", choices=("quick", "paper"), default="quick")
-    t.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="seed (default 0)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--host-devices", type=int, default=None, metavar="N",
                    help="split the CPU into N XLA devices and train each trial data-parallel "
@@ -247,7 +318,7 @@ def _build_parser():
                     help="gradient, bayes or both (default both, one after the other)")
     tc.add_argument("--scenarios", type=_count, default=8,
                     help="training scenarios, and as many held-out ones (default 8)")
-    tc.add_argument("--seconds", type=_positive("horizon"), default=4.0,
+    tc.add_argument("--seconds", type=_duration("horizon"), default=4.0,
                     help="closed-loop horizon per scenario [s] (default 4)")
     tc.add_argument("--estimator", choices=("oracle", "none", "ekf", "lstm"), default="oracle",
                     help="tire forces the controllers get (default oracle; lstm: the "
@@ -264,7 +335,7 @@ def _build_parser():
                     help="Adam step size on the log-parameters (default 0.05)")
     tc.add_argument("--range-factor", type=_positive("range factor"), default=10.0,
                     help="search box [x0/f, x0*f] around the start (default 10)")
-    tc.add_argument("--seed", type=int, default=0, help="training scenarios' seed; held-out "
+    tc.add_argument("--seed", type=_seed, default=0, help="training scenarios' seed; held-out "
                     "ones use seed + 1000 (default 0)")
     tc.add_argument("--out", required=True, metavar="RUN", help="run folder (created or resumed)")
     tc.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -287,7 +358,7 @@ def _build_parser():
                    help="EKF noise covariances (see simulate --help)")
     e.add_argument("--max-scenarios", type=_count, default=None,
                    help="use only the first N scenarios of the data set")
-    e.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    e.add_argument("--seed", type=_seed, default=0, help="noise seed (default 0)")
     e.add_argument("--out", default=None, help="folder for evaluation.json (optional)")
     e.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     return p
@@ -330,14 +401,19 @@ def _cmd_tune(a):
     _host_devices(a.host_devices)
     from jax4wis.apps import tune_lstm
 
-    if not os.path.isfile(os.path.join(a.data, "metadata.json")):
-        raise UsageError(f"--data {a.data}: no metadata.json (not a `jax4wis generate` folder)")
+    _check_data(a.data)
+    rundir.open_run_folder(a.out, "tune", inputs=[("--data", a.data)],
+                           legacy=("trials.jsonl", "tune_data.json"))
     try:
         s = tune_lstm.tune(a.data, a.out, a.trials, space=a.space, seed=a.seed,
-                      progress=not a.no_progress)
+                           progress=not a.no_progress)
     except ValueError as err:  # bad data set, or a resume with other settings
         raise UsageError(str(err)) from None
     best = s.get("best_value_val_rmse_N")
+    if s.get("best_trial") is None:  # every trial failed: there is no best to point at
+        print(f"jax4wis tune: error: all {s['trials']} trials failed; their reasons are in "
+              f"{a.out}/summary.json", file=sys.stderr)
+        return 1
     print(f"tune: {s['trials']} trials ({s['failed']} failed); best validation RMSE "
           f"{'n/a' if best is None else f'{best:.1f} N'} with {s.get('best_params')} -> "
           f"{a.out}/best_config.json")
@@ -353,6 +429,7 @@ def _cmd_tune_controller(a):
         setup = ct.Setup(estimator=a.estimator, seconds=a.seconds, n_scenarios=a.scenarios,
                          seed=a.seed, range_factor=a.range_factor)
         methods = ct.METHODS if a.method == "both" else (a.method,)
+        rundir.open_run_folder(a.out, "tune-controller", legacy=("setup.json",))
         s = ct.tune(a.out, setup, methods, steps=a.steps, trials=a.trials,
                     budget_s=a.budget_s, lr=a.lr, progress=not a.no_progress)
     except ValueError as err:  # a resume with other settings, bad numbers, corrupt folder
@@ -383,6 +460,10 @@ def _cmd_reproduce(a):
                else reproduce.ReproduceConfig(**kw))
     except ValueError as err:
         raise UsageError(str(err)) from None
+    n_steps = a.seconds * 100.0
+    _check_size(a, f"reproduce with {cfg.sweep} sweep scenarios of {a.seconds:g} s",
+                disk=13 * n_steps * _LOG_FLOATS * 4,
+                memory=(cfg.sweep + 3) * n_steps * _LOG_FLOATS * 4 * _COPIES)
     dist = (a.coordinator, a.num_processes, a.process_id)
     if any(v is not None for v in dist):
         if any(v is None for v in dist):
@@ -399,7 +480,7 @@ def _cmd_reproduce(a):
             reproduce.run(None, cfg, progress=False, log=lambda m: None)
             return 0
     t0 = time.perf_counter()
-    with rundir.atomic_folder(a.out, a.overwrite) as tmp:
+    with rundir.atomic_folder(a.out, a.overwrite, command="reproduce") as tmp:
         res = reproduce.run(tmp, cfg, progress=not a.no_progress,
                             log=lambda m: print(f"reproduce: {m}", flush=True))
     ps = res["paper_scene"]
@@ -414,17 +495,20 @@ def _cmd_reproduce(a):
 
 
 def _cmd_evaluate(a):
-    from jax4wis import ekf, evaluation, training
+    from jax4wis import datagen, ekf, evaluation, training
     from jax4wis.params import VehicleParams
 
     names = [n.strip() for n in a.estimators.split(",") if n.strip()]
     bad = [n for n in names if n not in ("ekf", "lstm")]
     if bad or not names:
         raise UsageError(f"--estimators: from ekf,lstm, got {a.estimators!r}")
-    if not os.path.isfile(os.path.join(a.data, "metadata.json")):
-        raise UsageError(f"--data {a.data}: no metadata.json (not a `jax4wis generate` folder)")
-    with open(os.path.join(a.data, "metadata.json")) as fh:
-        meta = json.load(fh)
+    meta = _check_data(a.data)
+    inputs = [("--data", a.data)]
+    if "lstm" in names:
+        est, path = _load_lstm(a.lstm)
+        inputs.append(("--lstm", path))
+    if a.out:
+        rundir.check_out(a.out, a.overwrite, inputs)  # before the work, not after
     n_all = int(meta["scenarios_written"])
     scen = list(range(min(n_all, a.max_scenarios or n_all)))
     results, config = {}, {"data": os.path.abspath(a.data), "scenarios": len(scen),
@@ -434,19 +518,20 @@ def _cmd_evaluate(a):
     if "ekf" in names:
         cfg = ekf.EKFConfig() if a.ekf_covariance == "paper" else ekf.EKFConfig.matched()
         try:
-            results["ekf"] = evaluation.evaluate_ekf(VehicleParams(), cfg, a.data, scen, a.noise_case,
-                                          a.seed)
+            results["ekf"] = evaluation.evaluate_ekf(VehicleParams(), cfg, a.data, scen,
+                                                     a.noise_case, a.seed)
         except (ValueError, OSError) as err:
             raise UsageError(f"--data {a.data}: {err}") from None
         except FloatingPointError as err:
             raise RuntimeError(f"EKF: {err}") from None
         config["ekf_covariance"] = a.ekf_covariance
     if "lstm" in names:
-        est, path = _load_lstm(a.lstm)
         try:
             results["lstm"] = training.evaluate(est, a.data, scen, noise_case=a.noise_case,
                                                 seed=a.seed)
-        except ValueError as err:
+        except datagen.DataError as err:
+            raise UsageError(f"--data {a.data}: {err}") from None
+        except ValueError as err:  # e.g. the LSTM's rate is not the data's
             raise UsageError(f"--lstm {path}: {err}") from None
         config["lstm"] = path
     print(f"per-wheel tire-force RMSE on {len(scen)} held-out scenarios of {a.data}, "
@@ -454,11 +539,22 @@ def _cmd_evaluate(a):
           "its Table III (CarSim, one closed-loop run)")
     print(rmse_table(results))
     if a.out:
-        with rundir.atomic_folder(a.out, a.overwrite) as tmp:
+        with rundir.atomic_folder(a.out, a.overwrite, inputs, command="evaluate") as tmp:
             with open(os.path.join(tmp, "evaluation.json"), "w") as fh:
                 json.dump({"config": config, "results": results,
                            "paper_table_iii": PAPER_TABLE_III}, fh, indent=1)
     return 0
+
+
+def _check_data(path) -> dict:
+    """The metadata of the data set ``--data path``, every shard opened: a damaged data
+    set is a one-line usage error before any work."""
+    from jax4wis import datagen
+
+    try:
+        return datagen.check_data_set(path)
+    except datagen.DataError as err:
+        raise UsageError(f"--data {path}: {err}") from None
 
 
 def _load_lstm(path):
@@ -505,13 +601,19 @@ def _cmd_simulate(a):
     n = int(round(a.seconds / cfg.plant.control_dt))
     if n < 2:
         raise UsageError(f"--seconds {a.seconds} is shorter than two control steps")
+    inputs = [("--lstm", lstm_path)] if lstm_path else []
+    rundir.check_out(a.out, a.overwrite, inputs)
+    n_scen = a.scenarios or 1
+    _check_size(a, f"simulate of {n_scen} scenario(s) x {a.seconds:g} s",
+                memory=n_scen * n * _LOG_FLOATS * 4 * _COPIES)
     if a.scenarios is None:
         specs = [{"mu_low": a.mu_low, "patch_x0_m": a.patch[0], "patch_x1_m": a.patch[1],
-                  "speed_kmh": a.speed_kmh, "obstacle_x_m": a.obstacle_x, "noise_seed": a.seed}]
+                  "speed_kmh": a.speed_kmh, "obstacle_x_m": a.obstacle_x,
+                  "noise_seed": a.seed % (2**31 - 1)}]
     else:
         specs = scenarios.sample(scenarios.SIMULATE, a.scenarios, a.seed, SIMULATE_STREAM)
     scen = scenarios.batch(specs, noise_gain=1.0, dtype=jnp.float32)
-    with rundir.atomic_folder(a.out, a.overwrite) as tmp:
+    with rundir.atomic_folder(a.out, a.overwrite, inputs, command="simulate") as tmp:
         run = jax.jit(jax.vmap(
             lambda sc: closed_loop.simulate(params, weights, sc, n, cfg, lstm_est)[1]))
         t0 = time.perf_counter()
@@ -523,8 +625,6 @@ def _cmd_simulate(a):
             sc_i = jax.tree.map(lambda v: v[i], scen)
             if not all(np.all(np.isfinite(np.asarray(v))) for v in g):
                 bad = [k for k, v in g._asdict().items() if not np.all(np.isfinite(v))]
-                print(f"simulate: scenario {i} went non-finite ({', '.join(bad)}); "
-                      "recorded without metrics", file=sys.stderr)
                 rows.append({"scenario": sp, "metrics": None, "nonfinite_fields": bad})
                 continue
             m = metrics.compute(g, sc_i.scene, float(sc_i.speed), params, cfg.plant.control_dt,
@@ -564,6 +664,12 @@ def _cmd_simulate(a):
             plots.forces(g, tmp, a.estimator + noise)
         with open(os.path.join(tmp, "results.json"), "w") as fh:
             json.dump(result, fh, indent=1)
+    bad = [i for i, r in enumerate(rows) if r["metrics"] is None]
+    if bad:
+        print(f"jax4wis simulate: error: {len(bad)} of {len(rows)} run(s) went non-finite "
+              f"(scenario {', '.join(map(str, bad[:10]))}); recorded in {a.out}/results.json",
+              file=sys.stderr)
+        return 1
     m = rows[0]["metrics"]
     first = ("first: non-finite" if m is None else
              f"first: max departure {m['max_departure_m']:.2f} m, "
@@ -588,13 +694,16 @@ def _cmd_open_loop(a):
     period = period if a.period_s is None else a.period_s
     if abs(amp_deg) > 90:
         raise UsageError(f"--amplitude-deg must be within +-90 deg, got {amp_deg}")
-    with rundir.atomic_folder(a.out, a.overwrite) as tmp:
+    cfg = PlantConfig()
+    n = int(round(a.seconds / cfg.control_dt))
+    if n < 1:
+        raise UsageError(f"--seconds {a.seconds} is shorter than one control step")
+    # the trajectory: about 100 floats per control step (states, outputs, commands)
+    _check_size(a, f"open-loop of {a.seconds:g} s", disk=n * 100 * 8,
+                memory=n * 100 * 4 * _COPIES)
+    with rundir.atomic_folder(a.out, a.overwrite, command="open-loop") as tmp:
         params = VehicleParams()
         road = (RoadParams.patch(a.mu, *a.patch) if a.patch else RoadParams.uniform(a.mu))
-        cfg = PlantConfig()
-        n = int(round(a.seconds / cfg.control_dt))
-        if n < 1:
-            raise UsageError(f"--seconds {a.seconds} is shorter than one control step")
         speed = units.kmh(a.speed_kmh)
         man = manoeuvres.make(a.manoeuvre, units.deg(amp_deg), t0=a.start_s, period=period,
                               rear_ratio=a.rear_ratio, torque_amp=a.torque_amp)
@@ -649,11 +758,20 @@ def _cmd_generate(a):
         raise UsageError(f"--rate-hz: {e}") from None
     if int(round(a.seconds * a.rate_hz)) < 1:
         raise UsageError(f"--seconds {a.seconds} at {a.rate_hz} Hz gives no sample")
+    samples = int(round(a.seconds * a.rate_hz))
+    chunk = min(a.chunk, 64) if a.source == "closed-loop" else a.chunk
+    _check_size(a, f"generate of {a.scenarios} scenarios x {samples} samples",
+                disk=a.scenarios * samples * _DATA_FLOATS * 4,
+                memory=min(chunk, a.scenarios) * samples * _DATA_FLOATS * 4 * _COPIES)
+    # a killed or interrupted generate keeps its temporary folder; the same command
+    # again takes it over and goes on from the next shard
+    resume = {"command": "generate", "source": a.source, "scenarios": a.scenarios,
+              "seconds": a.seconds, "rate_hz": a.rate_hz, "seed": a.seed, "chunk": chunk}
     t0 = time.perf_counter()
-    with rundir.atomic_folder(a.out, a.overwrite) as tmp:
+    with rundir.atomic_folder(a.out, a.overwrite, command="generate", resume=resume) as tmp:
         if a.source == "closed-loop":
             meta = loopdata.generate(tmp, a.scenarios, a.seconds, a.seed,
-                                     chunk=min(a.chunk, 64), progress=not a.no_progress)
+                                     chunk=chunk, progress=not a.no_progress)
         else:
             meta = datagen.generate(tmp, a.scenarios, a.seconds, a.rate_hz, a.seed,
                                     chunk=a.chunk, progress=not a.no_progress)
@@ -667,11 +785,54 @@ def _cmd_generate(a):
     return 0
 
 
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Within the block, SIGTERM (a scheduler's or ``kill``'s stop) acts like Ctrl-C: the
+    command's own interrupt handling runs (temporary folders removed, or kept where
+    resumable); outside the main thread (no signals there) that part does nothing.
+    Warnings are printed as one line each."""
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+    def one_line(message, category, filename, lineno, file=None, line=None):
+        print(f"jax4wis: warning: {message}", file=sys.stderr if file is None else file)
+
+    shown = warnings.showwarning
+    warnings.showwarning = one_line   # a warning is one line for a user, as errors are
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except ValueError:
+        old = None
+    try:
+        yield
+    finally:
+        warnings.showwarning = shown
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+def error_line(exc) -> str | None:
+    """One line for an error a user can act on (a file, a size, a value), or None for
+    one that is a bug."""
+    if isinstance(exc, OSError):
+        what = exc.filename if exc.filename is not None else ""
+        return f"{what}: {exc.strerror or exc}".lstrip(": ")
+    if isinstance(exc, MemoryError) or "RESOURCE_EXHAUSTED" in str(exc):  # host or XLA
+        return "out of memory; make the job smaller (fewer scenarios, shorter runs)"
+    if isinstance(exc, (OverflowError, ValueError)):
+        return f"{exc}"
+    return None
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["train"]:  # its own parser (``jax4wis.apps.train``)
-        from jax4wis.apps import train as train_cli
-        return train_cli.main(argv[1:])
+    with sigterm_as_interrupt():
+        if argv[:1] == ["train"]:  # its own parser (``jax4wis.apps.train``)
+            from jax4wis.apps import train as train_cli
+            return train_cli.main(argv[1:])
+        return _main(argv)
+
+
+def _main(argv):
     parser = _build_parser()
     a = None
     try:
@@ -687,15 +848,29 @@ def main(argv=None):
         print(msg.splitlines()[0], file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        if getattr(a, "command", None) in ("tune", "tune-controller"):
-            print(f"jax4wis {a.command}: interrupted; the same command resumes from "
-                  f"{a.out}", file=sys.stderr)
+        cmd = getattr(a, "command", None)
+        if cmd in ("tune", "tune-controller", "generate"):
+            print(f"jax4wis {cmd}: interrupted; the same command resumes "
+                  f"{'from ' + a.out if cmd != 'generate' else 'where it stopped'}",
+                  file=sys.stderr)
         else:
             print("jax4wis: interrupted; no output written", file=sys.stderr)
         return 130
     except RuntimeError as e:  # e.g. a simulation that went non-finite: nothing was written
         print(f"jax4wis: error: {str(e).splitlines()[0]}; no output written", file=sys.stderr)
         return 1
+    except Exception as e:  # noqa: BLE001 (one line, not a traceback, for the user)
+        line = error_line(e)
+        cmd = getattr(a, "command", "") or ""
+        if line is None:
+            if os.environ.get("JAX4WIS_TRACEBACK"):
+                raise
+            print(f"jax4wis {cmd}: internal error: {type(e).__name__}: "
+                  f"{str(e).splitlines()[0] if str(e) else ''} (JAX4WIS_TRACEBACK=1 shows "
+                  "where)", file=sys.stderr)
+            return 1
+        print(f"jax4wis {cmd}: error: {line.splitlines()[0]}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ class _UsageError(Exception):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
-        raise _UsageError(f"{self.prog}: {message}")
+        raise _UsageError(message)
 
 
 def _parser(prog):
@@ -94,30 +94,31 @@ def main(argv=None, prog="jax4wis train"):
         a = _parser(prog).parse_args(argv)
         from jax4wis import hostcpu
         hostcpu.request(a.host_devices)  # before JAX's first computation; ValueError: exit 2
-        meta_path = os.path.join(a.data, "metadata.json")
-        if not os.path.isfile(meta_path):
-            raise _UsageError(f"--data {a.data}: not a data set (no metadata.json)")
-        with open(meta_path) as f:
-            rate = float(json.load(f)["rate_hz"])
-        from jax4wis import lstm, training
+        from jax4wis import datagen, lstm, rundir, training
 
-        cfg = _config(a, rate)
-        summary = training.train(a.data, a.out, cfg, resume=not a.restart,
-                                 progress=not a.no_progress, max_seconds=a.max_seconds)
+        try:  # the whole data set is checked before anything is written to --out
+            meta = datagen.check_data_set(a.data)
+        except datagen.DataError as e:
+            raise _UsageError(f"--data {a.data}: {e}") from None
+        cfg = _config(a, float(meta["rate_hz"]))
+        rundir.open_run_folder(a.out, "train", inputs=[("--data", a.data)],
+                               legacy=("train_config.json",))
+        try:
+            summary = training.train(a.data, a.out, cfg, resume=not a.restart,
+                                     progress=not a.no_progress, max_seconds=a.max_seconds)
+        except training.ResumeError as e:
+            raise _UsageError(f"{e.reason}; use another --out, or --restart to start "
+                              "over") from None
         if summary["finished"]:
             est, _ = lstm.load(os.path.join(a.out, "best"))
             with open(os.path.join(a.out, "split.json")) as f:
                 val = json.load(f)["val"]
             ev = training.evaluate(est, a.data, val)
-            with open(os.path.join(a.out, "eval_val.json"), "w") as f:
-                json.dump(ev, f, indent=1)
+            rundir.write_json(os.path.join(a.out, "eval_val.json"), ev)
             summary["val_rmse_fx_N"] = ev.get("rmse_fx_N")
             summary["val_rmse_fy_N"] = ev.get("rmse_fy_N")
         print(json.dumps(summary, indent=1))
         return 0
-    except (_UsageError, ValueError, FileNotFoundError) as e:
-        print(f"{prog}: error: {str(e).splitlines()[0]}", file=sys.stderr)
-        return 2
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; run the same command again to resume",
               file=sys.stderr)
@@ -125,6 +126,18 @@ def main(argv=None, prog="jax4wis train"):
     except RuntimeError as e:  # training.TrainingDiverged
         print(f"{prog}: error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 1
+    except Exception as e:  # noqa: BLE001 (one line, not a traceback, for the user)
+        from jax4wis.apps.cli import error_line
+
+        line = str(e) if isinstance(e, _UsageError) else error_line(e)
+        if line is None:
+            if os.environ.get("JAX4WIS_TRACEBACK"):
+                raise
+            line = f"internal error: {type(e).__name__}: {e} (JAX4WIS_TRACEBACK=1 shows where)"
+            print(f"{prog}: {line.splitlines()[0]}", file=sys.stderr)
+            return 1
+        print(f"{prog}: error: {line.splitlines()[0]}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

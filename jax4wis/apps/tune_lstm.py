@@ -24,7 +24,7 @@ import os
 import shutil
 
 from jax4wis import bayesopt as bo
-from jax4wis import rundir, training
+from jax4wis import datagen, rundir, training
 
 
 def quick_space() -> bo.Space:
@@ -94,7 +94,7 @@ def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
         dims, space_name = SPACES[space](), space
     else:
         raise ValueError(f"space: one of {sorted(SPACES)} or a bayesopt.Space, got {space!r}")
-    meta = training._metadata(data_dir)
+    meta = datagen.check_data_set(data_dir)  # a damaged data set fails here, not per trial
     rate = float(meta["rate_hz"])
     os.makedirs(os.path.join(out_dir, "trials"), exist_ok=True)
     log_path = os.path.join(out_dir, "trials.jsonl")
@@ -103,7 +103,9 @@ def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
                           "data set, space or seed", "use another --out")
     counter = {"i": 0}
     if os.path.exists(log_path):
-        counter["i"] = len(bo.load_log(log_path)[1])
+        # the trials logged so far (the header aside); minimize's resume warns of a
+        # torn last line, once
+        counter["i"] = max(len(rundir.read_jsonl(log_path)) - 1, 0)
 
     def objective(params):
         i = counter["i"]
@@ -114,7 +116,7 @@ def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
         return float(s["best_val_rmse_N"])
 
     res = bo.minimize(objective, dims, trials, seed=seed, log_path=log_path,
-                      progress=progress)
+                      progress=progress, abort_on=(datagen.DataError,))
     ok = [t for t in res.trials if t.status == "ok"]
     summary = {"trials": len(res.trials), "failed": len(res.trials) - len(ok),
                "space": space_name, "seed": seed, "best_value_val_rmse_N": res.best_value,

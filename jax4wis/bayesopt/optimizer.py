@@ -391,11 +391,14 @@ def open_run(space: Space, seed: int, log_path: str | os.PathLike,
 
 def minimize(objective: Callable[[dict], float], space: Space, budget: int, seed: int = 0,
              log_path: str | os.PathLike | None = None, progress: bool = True,
-             n_initial: int | None = None, config: BOConfig | None = None) -> Result:
+             n_initial: int | None = None, config: BOConfig | None = None,
+             abort_on: tuple = ()) -> Result:
     """Minimise ``objective(params) -> float`` over ``space`` in ``budget`` trials.
 
     An exception raised by the objective (``Exception``, not KeyboardInterrupt) or a
-    non-finite value marks the trial failed (reason recorded) and the search goes on.
+    non-finite value marks the trial failed (reason recorded) and the search goes on,
+    except an instance of ``abort_on`` (exception types: errors no other trial would
+    escape, e.g. a damaged data set), which stops the search unrecorded and propagates.
     With ``log_path``, every trial is appended to that JSON-lines file before the next
     one starts; if the file exists the run resumes from it (``open_run``: same seed and
     space required) and continues to ``budget`` trials in total. ``config``: the
@@ -423,6 +426,8 @@ def minimize(objective: Callable[[dict], float], space: Space, budget: int, seed
             t0 = time.perf_counter()
             try:
                 value, reason = objective(dict(params)), None
+            except tuple(abort_on):
+                raise
             except Exception as e:  # noqa: BLE001 (a failed trial is data, not a crash)
                 value, reason = None, f"{type(e).__name__}: {e}"
             wall = time.perf_counter() - t0

@@ -98,19 +98,21 @@ class TireParams:
     Pure slip:  F0 = D sin(C atan(B s - E (B s - atan(B s)))),  B = K / (C D).
     Lateral:    K_y = ky_a sin(2 atan(Fz / ky_b)),  D_y = mu Fz (1 + pdy2 dfz).
     Longitud.:  K_x = kx Fz,                        D_x = mu Fz (1 + pdx2 dfz).
-    dfz = (Fz - fz0) / fz0. Combined slip by the MF cosine weighting functions
-    G_xa = cos(atan(B_xa alpha)), B_xa = rbx1 cos(atan(rbx2 kappa)) and
-    G_yk = cos(atan(B_yk kappa)), B_yk = rby1 cos(atan(rby2 alpha)), with the
-    weighting shape factors r_Cx1 = r_Cy1 fixed at their usual value 1.
-    Road friction scales D only (as the MF's lambda_mu), so the cornering
-    stiffness is a property of the carcass, independent of mu.
+    dfz = (Fz - fz0) / fz0. Combined slip by normalised slips (``tire.py``): each
+    slip in units of the slip where its own pure-slip curve peaks, both curves read
+    at the combined normalised slip, so the resultant stays inside the ellipse of the
+    two peaks D_x, D_y; it needs no parameters of its own, and 1 < C < 2 so that each
+    curve has a peak. Road friction scales D only (as the MF's lambda_mu), so the
+    cornering stiffness is a property of the carcass, independent of mu.
 
     ky_a, ky_b were fitted so that one tire has, at the static loads of the
     Table I car (5065 N front, 3201 N rear), cornering stiffnesses of Table I's
     Cf = 46235 N/rad and Cr = 31442 N/rad (per tire): two equations, two unknowns.
     With fz0 <= m g / 4 and pdy2 < 0 the sum of the four peak forces never
-    exceeds mu m g (Jensen) on a uniform road while no wheel lifts (the plant's loads
-    then sum to m g), so the car's lateral grip is bounded by mu g.
+    exceeds mu m g (Jensen) on a uniform road (the plant's loads sum to m g, a
+    lifted wheel's included), so the car's lateral grip is bounded by mu g. The load
+    sensitivity lets one lightly loaded tire's peak exceed mu Fz: by 1.6 % at the
+    static rear load, 3 % at 2500 N, 6.7 % at 640 N (pdy2 = -0.08).
     """
 
     ky_a: jax.Array = _f(71730.0)     # [N/rad] cornering-stiffness scale
@@ -123,10 +125,6 @@ class TireParams:
     fz0: jax.Array = _f(4000.0)       # [N] nominal load of the load-sensitivity terms
     pdy2: jax.Array = _f(-0.08)       # [-] lateral friction load sensitivity
     pdx2: jax.Array = _f(-0.06)       # [-] longitudinal friction load sensitivity
-    rbx1: jax.Array = _f(13.0)        # [-] combined slip, Fx reduction by alpha
-    rbx2: jax.Array = _f(9.7)         # [-]
-    rby1: jax.Array = _f(10.6)        # [-] combined slip, Fy reduction by kappa
-    rby2: jax.Array = _f(7.8)         # [-]
     sigma_y: jax.Array = _f(0.4)      # [m] lateral relaxation length
     sigma_x: jax.Array = _f(0.15)     # [m] longitudinal relaxation length
     v_low: jax.Array = _f(1.0)        # [m/s] slip speeds blend to sqrt(v^2 + v_low^2)
@@ -134,27 +132,35 @@ class TireParams:
     def __post_init__(self):
         _validate(
             self,
-            positive=("ky_a", "ky_b", "c_y", "kx", "c_x", "fz0", "sigma_y", "sigma_x", "v_low",
-                      "rbx1", "rby1"),
-            nonnegative=("rbx2", "rby2"),
+            positive=("ky_a", "ky_b", "c_y", "kx", "c_x", "fz0", "sigma_y", "sigma_x", "v_low"),
             prefix="tire.",
         )
+        if getattr(_state, "off", False):
+            return
         for name in ("e_y", "e_x"):
             v = _concrete(getattr(self, name))
-            if v is not None and not getattr(_state, "off", False) and not np.all(v < 1):
+            if v is not None and not np.all(v < 1):
                 raise ValueError(f"tire.{name}: Magic Formula curvature must be < 1, got {v}")
+        for name in ("c_y", "c_x"):
+            v = _concrete(getattr(self, name))
+            if v is not None and not np.all((v > 1) & (v < 2)):
+                raise ValueError(f"tire.{name}: Magic Formula shape factor must be in (1, 2) "
+                                 f"(a curve with a peak), got {v}")
 
 
 @struct.dataclass
 class VehicleParams:
     """The 4WISD car: Table I plus documented D-class extras.
 
-    Roll and pitch axes lie at ground level (roll-centre height zero), so all load
-    transfer passes through the springs, anti-roll bars and dampers and follows
-    the body's roll and pitch motion. Corner springs are set by one ride frequency
-    and damping ratio for both axles, which puts the elastic centre under the
-    sprung CG: pitch does not load the springs in heave, and the plant needs no
-    heave degree of freedom (wheel loads always sum to m g).
+    Roll and pitch axes lie at ground level (roll-centre height zero), so the sprung
+    mass's load transfer (m_s h_s a) passes through the springs, anti-roll bars and
+    dampers and follows the body's roll and pitch motion; the unsprung masses', at
+    the wheel-centre height r_unloaded, goes straight to the road (together
+    m h_cg a). Corner springs are set by one ride frequency and damping ratio for
+    both axles, which puts the elastic centre under the sprung CG: pitch does not
+    load the springs in heave, and the plant needs no heave degree of freedom (wheel
+    loads always sum to m g; when a wheel leaves the road the body's quasi-static
+    heave keeps them so).
     """
 
     # --- Table I (D-class sedan) ---
@@ -175,7 +181,9 @@ class VehicleParams:
     iyy_s: jax.Array = _f(2400.0)     # [kg m^2] sprung-mass pitch inertia about its CG
     ride_freq: jax.Array = _f(1.3)    # [Hz] corner ride frequency, both axles
     ride_damping: jax.Array = _f(0.3)  # [-] corner damping ratio
-    k_arb_f: jax.Array = _f(20000.0)  # [N m/rad] front anti-roll bar (roll gradient ~3.9 deg/g total)
+    # [N m/rad] front anti-roll bar; with the springs, roll stiffness 70.2 kN m/rad front
+    # and 39.7 rear, roll gradient m_s h_s / (K_phi - m_s g h_s) = 4.85 deg/g
+    k_arb_f: jax.Array = _f(20000.0)
     k_arb_r: jax.Array = _f(8000.0)   # [N m/rad] rear anti-roll bar
     f_rr: jax.Array = _f(0.012)       # [-] rolling-resistance coefficient
     cd_area: jax.Array = _f(0.66)     # [m^2] drag coefficient x frontal area (0.29 x 2.28)
@@ -188,6 +196,9 @@ class VehicleParams:
     torque_max: jax.Array = _f(1000.0)  # [N m] in-wheel motor torque limit, drive and regen
     tau_motor: jax.Array = _f(0.02)   # [s] motor torque time constant
     omega_rr: jax.Array = _f(1.0)     # [rad/s] rolling resistance fades in over this wheel speed
+    # [s] the unsprung masses' load transfer follows the car's acceleration with this lag:
+    # about the wheel-hop mode's (40 kg on ~250 kN/m of tire, 13 Hz, damped: 2 zeta / omega)
+    tau_unsprung: jax.Array = _f(0.01)
     tire: TireParams = struct.field(default_factory=TireParams)
 
     def __post_init__(self):
@@ -195,7 +206,8 @@ class VehicleParams:
             self,
             positive=("mass", "iz", "iw", "track", "lf", "lr", "cf", "cr", "r_unloaded", "r_eff",
                       "h_cg", "ixx_s", "iyy_s", "ride_freq", "g", "steer_max", "steer_rate_max",
-                      "tau_steer", "torque_max", "tau_motor", "omega_rr", "rho_air"),
+                      "tau_steer", "torque_max", "tau_motor", "omega_rr", "rho_air",
+                      "tau_unsprung"),
             nonnegative=("m_unsprung", "ride_damping", "k_arb_f", "k_arb_r", "f_rr", "cd_area"),
         )
         m, mu = _concrete(self.mass), _concrete(self.m_unsprung)

@@ -13,21 +13,57 @@ Dynamics", ch. 7):
 In steady state they equal the kinematic slips (with |v_cx| blended to v_eff, so
 nothing divides by a speed at stand-still; 0.13 % off at 20 m/s). Forces are in the
 wheel frame, WHEELS order when batched.
+
+Combined slip (normalised slips, the similarity idea of Pacejka's book, sec. 4.3):
+each slip is measured in units of the slip at which its own pure-slip curve peaks,
+
+    s_x = kappa / kappa_pk,   s_y = alpha / alpha_pk,   s = sqrt(s_x^2 + s_y^2),
+
+where kappa_pk = X_x / B_x and alpha_pk = X_y / B_y move with the load and the road's
+friction (B = K / (C D)); X solves X - E (X - atan X) = tan(pi / (2 C)), the input
+at which D sin(C atan(.)) reaches D. The combined force is each pure-slip curve read
+at the combined slip, pointed along (s_x, s_y):
+
+    F_x = F_x0(s kappa_pk) s_x / s,   F_y = F_y0(s alpha_pk) s_y / s.
+
+With one slip zero this is the pure-slip curve itself, so the cornering and
+longitudinal stiffnesses are unchanged; and since |F_x0| <= D_x, |F_y0| <= D_y,
+(F_x / D_x)^2 + (F_y / D_y)^2 <= (s_x^2 + s_y^2) / s^2 = 1: the resultant never
+leaves the friction ellipse of the pure-slip peaks, on any road and at any load.
+(The Magic Formula's cosine weighting functions with fixed B factors, which this
+replaces, let the resultant reach 1.32 mu Fz on mu 0.2, where the peaks sit at small
+slips and the fixed weights hardly reduce either force.)
 """
 
-import jax
 import jax.numpy as jnp
 
 from jax4wis import fastmath
 from jax4wis.params import TireParams
 
 _EPS_D = 1e-3  # [N] keeps B = K / (C D) finite when a wheel lifts off (Fz -> 0)
+_EPS_S = 1e-6  # [-] s = sqrt(s_x^2 + s_y^2 + _EPS_S^2): F / s finite at zero slip
 
 
 def _mf(b, c, d, e, s):
     """Pure-slip Magic Formula D sin(C atan(B s - E (B s - atan(B s))))."""
     bs = b * s
     return d * jnp.sin(c * fastmath.atan(bs - e * (bs - fastmath.atan(bs))))
+
+
+def peak_input(c, e, iterations=8):
+    """X with X - E (X - atan X) = tan(pi / (2 C)): B s at the Magic Formula's peak.
+
+    Newton's method from X = tan(pi / (2 C)); the left side is increasing in X for
+    E < 1, convex for E <= 0 and concave for 0 < E < 1, so the iterates approach the
+    root from one side (eight are far more than float64 needs). Needs 1 < C < 2.
+    Scalars (tire parameters), so it costs nothing beside the per-wheel work.
+    """
+    target = jnp.tan(0.5 * jnp.pi / c)
+    x = target
+    for _ in range(iterations):
+        f = x - e * (x - jnp.arctan(x)) - target
+        x = x - f / (1.0 - e * x * x / (1.0 + x * x))
+    return x
 
 
 def cornering_stiffness(tp: TireParams, fz):
@@ -40,8 +76,15 @@ def cornering_stiffness(tp: TireParams, fz):
     return tp.ky_a * 2.0 * z / (1.0 + z * z)
 
 
+def peak_forces(tp: TireParams, fz, mu):
+    """(D_x, D_y): (...) [N] pure-slip peak forces mu Fz (1 + pdx2 dfz), mu Fz (1 + pdy2 dfz)."""
+    fz = jnp.maximum(fz, 0.0)
+    dfz = (fz - tp.fz0) / tp.fz0
+    return mu * fz * (1.0 + tp.pdx2 * dfz), mu * fz * (1.0 + tp.pdy2 * dfz)
+
+
 def forces(tp: TireParams, alpha, kappa, fz, mu):
-    """Tire forces in the wheel frame.
+    """Tire forces in the wheel frame (combined slip as in the module docstring).
 
     Args:
       tp: tire parameters.
@@ -53,23 +96,19 @@ def forces(tp: TireParams, alpha, kappa, fz, mu):
       fx, fy: (...) [N] longitudinal and lateral force.
     """
     fz = jnp.maximum(fz, 0.0)
-    dfz = (fz - tp.fz0) / tp.fz0
-    # lateral, pure slip
-    ky = cornering_stiffness(tp, fz)
-    dy = mu * fz * (1.0 + tp.pdy2 * dfz)
-    by = ky / (tp.c_y * dy + _EPS_D)
-    fy0 = _mf(by, tp.c_y, dy, tp.e_y, alpha)
-    # longitudinal, pure slip
-    kx = tp.kx * fz
-    dx = mu * fz * (1.0 + tp.pdx2 * dfz)
-    bx = kx / (tp.c_x * dx + _EPS_D)
-    fx0 = _mf(bx, tp.c_x, dx, tp.e_x, kappa)
-    # combined slip, cos(atan(z)) = 1 / sqrt(1 + z^2) (shape factors r_Cx1 = r_Cy1 = 1)
-    bxa = tp.rbx1 * jax.lax.rsqrt(1.0 + (tp.rbx2 * kappa) ** 2)
-    byk = tp.rby1 * jax.lax.rsqrt(1.0 + (tp.rby2 * alpha) ** 2)
-    gxa = jax.lax.rsqrt(1.0 + (bxa * alpha) ** 2)
-    gyk = jax.lax.rsqrt(1.0 + (byk * kappa) ** 2)
-    return fx0 * gxa, fy0 * gyk
+    dx, dy = peak_forces(tp, fz, mu)
+    by = cornering_stiffness(tp, fz) / (tp.c_y * dy + _EPS_D)
+    bx = tp.kx * fz / (tp.c_x * dx + _EPS_D)
+    xy, xx = peak_input(tp.c_y, tp.e_y), peak_input(tp.c_x, tp.e_x)
+    # normalised slips: 1 at each pure-slip peak
+    sy = alpha * (by / xy)
+    sx = kappa * (bx / xx)
+    s = jnp.sqrt(sx * sx + sy * sy + _EPS_S * _EPS_S)
+    inv_s = 1.0 / s
+    # the pure-slip curves at the combined slip, with B s_pk = X: _mf(X, C, D, E, s)
+    fx = _mf(xx, tp.c_x, dx, tp.e_x, s) * (sx * inv_s)
+    fy = _mf(xy, tp.c_y, dy, tp.e_y, s) * (sy * inv_s)
+    return fx, fy
 
 
 def slip_rates(tp: TireParams, alpha, kappa, v_cx, v_cy, omega_re):

@@ -9,7 +9,9 @@ Stands in for CarSim (docs/design.md section 3). Degrees of freedom:
 * four wheel spins omega_i driven by the in-wheel motor torques;
 * lagged tire slips alpha_i, kappa_i (relaxation lengths, see ``tire.py``);
 * actuator states: steer angles delta_i (first-order lag, rate and angle limits)
-  and motor torques T_i (first-order lag, torque limit).
+  and motor torques T_i (first-order lag, torque limit);
+* the acceleration the unsprung masses' load transfer follows (first-order lag
+  ``tau_unsprung`` of the acceleration of O; see "Wheel loads").
 
 Body equations. With w = (vx, vy, r, p, q) (p = d phi/dt, q = d theta/dt), the
 sprung CG sits at (h theta, -h phi, h) from the reference point O on the ground
@@ -33,8 +35,21 @@ yaw moment of wheel i is ``x_i Fy_b - y_i Fx_b`` (docs/design.md section 1); dra
 along x at O. Sums are taken in left/right pairs so a mirror-symmetric state gives
 exactly zero lateral force, yaw moment and roll moment.
 
-Wheel loads: Fz_i = static - k_i z_i - c_i dz_i/dt -+ k_arb phi / t_w (clipped at 0
-for the tire). IMU accelerations are the total external force over the mass.
+Wheel loads. The suspension's corner loads static - k_i z_i - c_i dz_i/dt -+ k_arb phi / t_w
+sum to m g; the unsprung masses, which ride on the road at the wheel-centre height R
+rather than on the springs, add their own transfer (``unsprung_transfer``: 2 m_unsprung
+R a_y / t per axle, 4 m_unsprung R a_x / L between the axles), so that the whole car's
+transfer is m h_cg a (m h_cg = m_s h + 4 m_unsprung R). The acceleration that transfer
+follows is a state, the acceleration of O lagged by ``tau_unsprung`` (10 ms, about the
+wheel-hop mode's response through the tires' vertical compliance): taken
+instantaneously it would close an algebraic loop (loads -> tire forces ->
+acceleration -> loads) that costs a second tire evaluation per stage to solve. In
+steady and quasi-steady states it is the acceleration itself. A wheel whose load would
+be negative leaves the road (``lift_off``): the body rises by the quasi-static heave
+at which the wheels left on the road carry m g, so the tire loads, >= 0, always sum
+to m g, and the roll and pitch equations take the generalised forces of what each
+corner's suspension then carries, Fz_i - (unsprung transfer)_i - static_i.
+IMU accelerations are the total external force over the mass.
 Wheel spin: Iw d omega_i/dt = T_i - R_e Fx_i - f_rr Fz_i R_e tanh(omega_i / omega_rr).
 """
 
@@ -70,6 +85,8 @@ class VehicleState:
     alpha: jax.Array       # (4,) [-] lagged lateral slip (paper sign)
     delta: jax.Array       # (4,) [rad] actual road-wheel steer angles
     torque: jax.Array      # (4,) [N m] actual motor torques
+    unsprung_ax: jax.Array  # [m/s^2] acceleration of O along x (yaw frame), lagged by
+    unsprung_ay: jax.Array  # [m/s^2] ... and along y: what the unsprung transfer follows
 
 
 class Command(NamedTuple):
@@ -95,7 +112,7 @@ def initial_state(params: VehicleParams, speed, x=0.0, y=0.0, psi=0.0) -> Vehicl
     return VehicleState(
         x=z + x, y=z + y, psi=z + psi, vx=speed, vy=z, r=z, roll=z, pitch=z,
         roll_rate=z, pitch_rate=z, omega=z4 + (speed / params.r_eff)[..., None],
-        kappa=z4, alpha=z4, delta=z4, torque=z4)
+        kappa=z4, alpha=z4, delta=z4, torque=z4, unsprung_ax=z, unsprung_ay=z)
 
 
 def _pairs(v):
@@ -104,11 +121,8 @@ def _pairs(v):
 
 
 def wheel_loads(params: VehicleParams, s: VehicleState):
-    """(4,) [N] wheel loads before clipping, and the suspension's (roll, pitch) moments [N m].
-
-    The moments are the generalised forces of springs, dampers and bars on the
-    sprung mass; gravity is added in ``derivative``.
-    """
+    """(4,) [N] corner loads of the suspension: static load minus spring, damper and bar
+    forces, before any wheel lifts (they sum to m g and may be negative)."""
     xw, yw = params.wheel_x, params.wheel_y
     z = yw * s.roll[..., None] - xw * s.pitch[..., None]
     zd = yw * s.roll_rate[..., None] - xw * s.pitch_rate[..., None]
@@ -116,10 +130,47 @@ def wheel_loads(params: VehicleParams, s: VehicleState):
     side = jnp.asarray([1.0, -1.0, 1.0, -1.0], z.dtype)
     dfz = -(params.spring_rate * z + params.damper_rate * zd) - side * k_bar * (
         s.roll[..., None] / params.track)
-    f_sum, r_sum, f_diff, r_diff = _pairs(dfz)
-    m_roll = 0.5 * params.track * (f_diff + r_diff)
-    m_pitch = -(params.lf * f_sum - params.lr * r_sum)
-    return params.fz_static + dfz, m_roll, m_pitch
+    return params.fz_static + dfz
+
+
+# the proper non-empty subsets of the four wheels, for the heave of ``lift_off``
+_SUBSETS = tuple(tuple(i for i in range(4) if mask >> i & 1) for mask in range(1, 15))
+
+
+def lift_off(params: VehicleParams, loads):
+    """(4,) [N] tire loads >= 0 that sum to m g: the wheels whose ``loads`` would be
+    negative leave the road.
+
+    The body rises by the quasi-static heave h >= 0 (no heave inertia) at which the
+    wheels still on the road carry the weight: every corner spring unloads by k_i h and
+    sum_i max(loads_i - k_i h, 0) = m g. The left side is convex and decreasing in h, the
+    maximum of the lines sum_{i in S} (loads_i - k_i h) - m g over the subsets S of
+    wheels, so its root is the largest of their roots (sum_S loads_i - m g) / sum_S k_i;
+    the full set's is 0 (``loads`` sum to m g). With every wheel down, h = 0 and the
+    loads are unchanged.
+    """
+    k = params.spring_rate
+    w = params.mass * params.g
+    h = jnp.zeros_like(loads[..., 0])
+    for sub in _SUBSETS:
+        num = sum(loads[..., i] for i in sub) - w
+        h = jnp.maximum(h, num * (1.0 / sum(k[..., i] for i in sub)))
+    return jnp.maximum(loads - k * h[..., None], 0.0)
+
+
+def unsprung_transfer(params: VehicleParams, ax, ay):
+    """(4,) [N] load transfer of the unsprung masses, which ride on the road at the
+    wheel-centre height R (``r_unloaded``) rather than on the springs.
+
+    Each axle's 2 m_unsprung accelerating at (ax, ay) [m/s^2] (those of O) moves
+    2 m_unsprung R ay / t from its inner to its outer wheel, and the four together move
+    4 m_unsprung R ax / L between the axles, half per wheel; with the sprung mass's
+    m_s h_s through the springs this makes the whole car's m h_cg.
+    """
+    c = 2.0 * params.m_unsprung * params.r_unloaded
+    lat = c * ay / params.track
+    lon = c * ax / params.wheelbase
+    return jnp.stack([-lon - lat, -lon + lat, lon - lat, lon + lat], axis=-1)
 
 
 def _materialize(x):
@@ -182,8 +233,9 @@ def evaluate(params: VehicleParams, road: RoadParams, s: VehicleState, cmd: Comm
     cpsi, spsi = _materialize(jnp.cos(s.psi)), _materialize(jnp.sin(s.psi))
     mu = road_lib.friction(road, s.x[..., None] + xw * cpsi[..., None] - yw * spsi[..., None],
                            s.y[..., None] + xw * spsi[..., None] + yw * cpsi[..., None])
-    fz_raw, m_roll, m_pitch = wheel_loads(p, s)
-    fz = jnp.maximum(fz_raw, 0.0)
+    # loads: suspension plus the unsprung masses' transfer, wheels off the road
+    transfer = unsprung_transfer(p, s.unsprung_ax, s.unsprung_ay)
+    fz = _materialize(lift_off(p, wheel_loads(p, s) + transfer))
     fx, fy = tire_lib.forces(tp, s.alpha, s.kappa, fz, mu)
     fx, fy = _materialize(fx), _materialize(fy)
     fxb = cd * fx - sd * fy
@@ -194,6 +246,12 @@ def evaluate(params: VehicleParams, road: RoadParams, s: VehicleState, cmd: Comm
     f_x = (fx_f + fx_r) - drag
     f_y = fy_f + fy_r
     m_z = p.lf * fy_f - p.lr * fy_r - 0.5 * p.track * (fx_fd + fx_rd)
+    # generalised forces of the suspension on roll and pitch: what each corner's
+    # suspension carries beyond its static load (the tire load less the unsprung
+    # masses' own transfer; all of it for a wheel off the road)
+    q_f, q_r, q_fd, q_rd = _pairs(fz - transfer - p.fz_static)
+    m_roll = 0.5 * p.track * (q_fd + q_rd)
+    m_pitch = -(p.lf * q_f - p.lr * q_r)
 
     # body: M(phi, theta) dw/dt = g
     u, v, r, pr, qr = s.vx, s.vy, s.r, s.roll_rate, s.pitch_rate
@@ -235,7 +293,9 @@ def evaluate(params: VehicleParams, road: RoadParams, s: VehicleState, cmd: Comm
     rates = VehicleState(
         x=u * cpsi - v * spsi, y=u * spsi + v * cpsi,
         psi=r, vx=du, vy=dv, r=dr, roll=pr, pitch=qr, roll_rate=dp, pitch_rate=dq,
-        omega=domega, kappa=dkappa, alpha=dalpha, delta=ddelta, torque=dtorque)
+        omega=domega, kappa=dkappa, alpha=dalpha, delta=ddelta, torque=dtorque,
+        unsprung_ax=(du - r * v - s.unsprung_ax) / p.tau_unsprung,
+        unsprung_ay=(dv + r * u - s.unsprung_ay) / p.tau_unsprung)
     out = Outputs(fx=fx, fy=fy, fz=fz, mu=mu, ax=f_x / p.mass, ay=f_y / p.mass, yaw_moment=m_z)
     return rates, out
 

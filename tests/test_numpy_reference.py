@@ -75,6 +75,8 @@ def _random_states(rng, n, near_edges=False):
     x[:, npp.ALPHA] = u(-0.2, 0.2, (n, 4))
     x[:, npp.DELTA] = u(-0.3, 0.3, (n, 4))
     x[:, npp.TORQUE] = u(-800.0, 800.0, (n, 4))
+    x[:, npp.UNSPRUNG_AX] = u(-10.0, 10.0)
+    x[:, npp.UNSPRUNG_AY] = u(-10.0, 10.0)
     if near_edges:
         P = npp.NumpyParams.from_params(VP)  # for the wheel positions only
         i = rng.integers(0, 4, n)
@@ -89,8 +91,9 @@ def _random_states(rng, n, near_edges=False):
 
 
 def _special_states():
-    """Corner cases: stand-still, a lifted wheel, reversing, a level straight run."""
-    x = np.zeros((4, npp.N_STATE))
+    """Corner cases: stand-still, a lifted wheel, reversing, a level straight run, two
+    and three wheels lifted (roll and pitch beyond what the car reaches, rates)."""
+    x = np.zeros((7, npp.N_STATE))
     x[1, npp.VX] = 20.0
     x[1, npp.OMEGA] = 20.0 / VP.r_eff
     x[1, npp.ROLL] = 0.05
@@ -101,7 +104,14 @@ def _special_states():
     x[3, npp.VX] = 30.0
     x[3, npp.OMEGA] = 30.0 / VP.r_eff
     x[3, npp.X] = PATCH["x0"]
-    cmd = np.zeros((4, npp.N_CMD))
+    x[4:, npp.VX] = 15.0
+    x[4:, npp.OMEGA] = 15.0 / VP.r_eff * np.array([1.0, 1.05, 0.9, 1.1])
+    x[4:, npp.ALPHA] = 0.1
+    x[4:, npp.DELTA] = 0.2
+    x[4, npp.ROLL], x[4, npp.ROLL_RATE] = 0.2, 1.0                    # both left wheels
+    x[5, npp.ROLL], x[5, npp.PITCH], x[5, npp.PITCH_RATE] = 0.3, 0.25, 1.0  # all but FR
+    x[6, npp.ROLL], x[6, npp.PITCH] = -0.15, -0.12                     # FR
+    cmd = np.zeros((7, npp.N_CMD))
     cmd[1, npp.CMD_TORQUE] = 300.0
     cmd[2, npp.CMD_STEER] = [0.5, 0.5, 0.0, 0.0]
     return x, cmd
@@ -169,7 +179,9 @@ def test_derivative_matches_jax(road_kind):
     if road_kind == "patch":  # the patch edges are really sampled
         mu = out_np["mu"]
         assert np.any((mu > 0.3) & (mu < 0.75)) and np.any(mu < 0.21) and np.any(mu > 0.84)
-    assert np.any(out_np["fz"] == 0.0)  # a lifted wheel
+    lifted = (out_np["fz"] == 0.0).sum(axis=1)
+    assert np.any(lifted == 1) and np.any(lifted == 2) and np.any(lifted == 3)  # wheels off
+    np.testing.assert_allclose(out_np["fz"].sum(axis=1), VP.mass * VP.g, rtol=1e-12)
     for name, cols in npp.STATE_COLUMNS.items():
         _assert_close(xdot[:, cols], xdot_jax[:, cols], RTOL_EVAL, f"d {name}/dt")
     for name in vehicle.Outputs._fields:

@@ -13,15 +13,20 @@ Where the JAX plant writes the body equations out term by term and solves them
 by an unrolled Cholesky, this module builds the mass matrix from the kinetic
 energy, M = dT^2/dw^2 as a sum of outer products of velocity Jacobians, takes the
 velocity-dependent terms from the generic form of Kirchhoff's and Lagrange's
-equations (d(M w)/dt = M dw/dt + dM/dt w), the generalised suspension forces from
-the gradient of the potential and Rayleigh dissipation functions, and solves with
-``np.linalg.solve`` (LAPACK LU).
+equations (d(M w)/dt = M dw/dt + dM/dt w), the generalised suspension forces by
+virtual work from what each corner's suspension carries, and solves with
+``np.linalg.solve`` (LAPACK LU). The tire's peak inputs come from bisection (the JAX
+tire uses Newton's method), the heave of a car with a wheel off the road from
+iterating on the set of wheels in contact (the JAX plant takes the largest root over
+subsets of wheels), and the unsprung masses' load transfer from per-axle moment
+balances.
 
 Layouts (wheel order FL, FR, RL, RR everywhere):
 
-* state ``x``: (B, 30), columns x, y, psi, vx, vy, r, roll, pitch, roll_rate,
-  pitch_rate, omega[4], kappa[4], alpha[4], delta[4], torque[4] (the fields of
-  ``jax4wis.vehicle.VehicleState`` in order; see :func:`state_to_flat`);
+* state ``x``: (B, 32), columns x, y, psi, vx, vy, r, roll, pitch, roll_rate,
+  pitch_rate, omega[4], kappa[4], alpha[4], delta[4], torque[4], unsprung_ax,
+  unsprung_ay (the fields of ``jax4wis.vehicle.VehicleState`` in order; see
+  :func:`state_to_flat`);
 * command ``u``: (B, 8), columns steer[4] [rad], torque[4] [N m].
 
 The computation dtype follows the state: float32 and float64 both work.
@@ -35,7 +40,7 @@ import numpy as np
 
 from jax4wis.params import RoadParams, VehicleParams
 
-N_STATE = 30
+N_STATE = 32
 N_CMD = 8
 
 # state columns
@@ -45,26 +50,34 @@ KAPPA = slice(14, 18)
 ALPHA = slice(18, 22)
 DELTA = slice(22, 26)
 TORQUE = slice(26, 30)
+UNSPRUNG_AX, UNSPRUNG_AY = 30, 31
 # command columns
 CMD_STEER = slice(0, 4)
 CMD_TORQUE = slice(4, 8)
 
 _STATE_FIELDS = ("x", "y", "psi", "vx", "vy", "r", "roll", "pitch", "roll_rate", "pitch_rate",
-                 "omega", "kappa", "alpha", "delta", "torque")
-_N_SCALAR_FIELDS = 10
+                 "omega", "kappa", "alpha", "delta", "torque", "unsprung_ax", "unsprung_ay")
+_WHEEL_FIELDS = ("omega", "kappa", "alpha", "delta", "torque")  # (4,) each
 # VehicleState field name -> its columns of the flat state
-STATE_COLUMNS = {name: slice(i, i + 1) if i < _N_SCALAR_FIELDS
-                 else slice(4 * i - 30, 4 * i - 26) for i, name in enumerate(_STATE_FIELDS)}
+STATE_COLUMNS = {}
+_col = 0
+for _name in _STATE_FIELDS:
+    _n = 4 if _name in _WHEEL_FIELDS else 1
+    STATE_COLUMNS[_name] = slice(_col, _col + _n)
+    _col += _n
+assert _col == N_STATE
+del _col, _name, _n
 
 V_DRAG = 0.1    # [m/s] drag is 1/2 rho CdA vx sqrt(vx^2 + V_DRAG^2), a smooth vx |vx|
 EPS_D = 1e-3    # [N] added to C D in B = K / (C D + EPS_D): finite B at zero load
+EPS_S = 1e-6    # [-] combined normalised slip sqrt(s_x^2 + s_y^2 + EPS_S^2): finite F / s at 0
 
 _VEHICLE_FIELDS = ("mass", "iz", "iw", "track", "lf", "lr", "r_unloaded", "r_eff", "h_cg",
                    "m_unsprung", "ixx_s", "iyy_s", "ride_freq", "ride_damping", "k_arb_f",
                    "k_arb_r", "f_rr", "cd_area", "rho_air", "g", "steer_max", "steer_rate_max",
-                   "tau_steer", "torque_max", "tau_motor", "omega_rr")
+                   "tau_steer", "torque_max", "tau_motor", "omega_rr", "tau_unsprung")
 _TIRE_FIELDS = ("ky_a", "ky_b", "c_y", "e_y", "kx", "c_x", "e_x", "fz0", "pdy2", "pdx2",
-                "rbx1", "rbx2", "rby1", "rby2", "sigma_y", "sigma_x", "v_low")
+                "sigma_y", "sigma_x", "v_low")
 _ROAD_FIELDS = ("mu_base", "patch_mu", "patch_x0", "patch_x1", "patch_y0", "patch_y1", "edge")
 
 
@@ -91,6 +104,8 @@ class NumpyParams:
       c_damp: (4,) [N s/m] corner damper rates, 2 zeta (2 pi f) x corner sprung mass.
       k_bar: (4,) [N m/rad] anti-roll-bar rate of each wheel's axle.
       side: (4,) [-] +1 on the left wheels, -1 on the right.
+      x_peak_x, x_peak_y: () [-] Magic Formula input B s at the peak of the longitudinal
+        and lateral pure-slip curves (see :func:`peak_input`).
     """
 
     vehicle: dict
@@ -106,6 +121,8 @@ class NumpyParams:
     c_damp: np.ndarray
     k_bar: np.ndarray
     side: np.ndarray
+    x_peak_x: np.ndarray
+    x_peak_y: np.ndarray
 
     @property
     def dtype(self):
@@ -162,7 +179,9 @@ class NumpyParams:
 
         out = NumpyParams(vehicle=veh, tire=tire, road=road, wheel_x=wheel_x, wheel_y=wheel_y,
                           m_s=m_s, m_u=m_u, h=h, fz_static=fz_static, k_spring=k_spring,
-                          c_damp=c_damp, k_bar=k_bar, side=side)
+                          c_damp=c_damp, k_bar=k_bar, side=side,
+                          x_peak_x=peak_input(tire["c_x"], tire["e_x"]),
+                          x_peak_y=peak_input(tire["c_y"], tire["e_y"]))
         return out.astype(dtype)
 
     def astype(self, dtype) -> "NumpyParams":
@@ -181,21 +200,22 @@ class NumpyParams:
 
 
 def state_to_flat(state) -> np.ndarray:
-    """A ``VehicleState`` (leaves (...) and (..., 4)) as a (..., 30) NumPy array."""
+    """A ``VehicleState`` (leaves (...) and (..., 4)) as a (..., 32) NumPy array."""
     cols = [np.asarray(getattr(state, name)) for name in _STATE_FIELDS]
-    cols = [c[..., None] for c in cols[:_N_SCALAR_FIELDS]] + cols[_N_SCALAR_FIELDS:]
+    cols = [c if name in _WHEEL_FIELDS else c[..., None] for name, c in zip(_STATE_FIELDS, cols)]
     return np.concatenate(cols, axis=-1)
 
 
 def flat_to_state(x):
-    """A (..., 30) array as a ``jax4wis.vehicle.VehicleState`` of NumPy leaves."""
+    """A (..., 32) array as a ``jax4wis.vehicle.VehicleState`` of NumPy leaves."""
     from jax4wis.vehicle import VehicleState  # the only use of jax4wis.vehicle
 
     x = np.asarray(x)
     if x.shape[-1] != N_STATE:
         raise ValueError(f"expected a (..., {N_STATE}) state, got shape {x.shape}")
     fields = {name: x[..., cols] for name, cols in STATE_COLUMNS.items()}
-    fields.update({name: fields[name][..., 0] for name in _STATE_FIELDS[:_N_SCALAR_FIELDS]})
+    fields.update({name: fields[name][..., 0] for name in _STATE_FIELDS
+                   if name not in _WHEEL_FIELDS})
     return VehicleState(**fields)
 
 
@@ -232,8 +252,31 @@ def _magic_formula(b, c, d, e, s):
     return d * np.sin(c * np.arctan(phi))
 
 
+def peak_input(c, e):
+    """The Magic Formula's input X = B s at its peak, by bisection (float64).
+
+    D sin(C atan(phi)) peaks where C atan(phi) = pi/2, phi = X - E (X - atan X), i.e.
+    phi(X) = tan(pi / (2 C)) (needs 1 < C < 2); phi is increasing for E < 1, and
+    phi(X) >= min(1, 1 - E) X - |E| pi/2, which brackets the root.
+    """
+    c, e = float(c), float(e)
+    target = np.tan(np.pi / (2.0 * c))
+    phi = lambda x: x - e * (x - np.arctan(x))  # noqa: E731
+    lo, hi = 0.0, (target + abs(e) * np.pi / 2) / min(1.0, 1.0 - e) + 1.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if phi(mid) < target else (lo, mid)
+    return np.asarray(0.5 * (lo + hi))
+
+
 def tire_forces(P: NumpyParams, alpha, kappa, fz, mu):
     """Combined-slip Magic Formula forces in the wheel frame.
+
+    Each slip is normalised by the slip at which its own pure-slip curve peaks
+    (kappa_pk = X_x / B_x, alpha_pk = X_y / B_y, see :func:`peak_input`), and both
+    pure-slip curves are read at the combined normalised slip s = |(s_x, s_y)|, the
+    resultant pointing along (s_x, s_y): F_x = F_x0(s kappa_pk) s_x / s,
+    F_y = F_y0(s alpha_pk) s_y / s. One slip zero gives the pure-slip curve.
 
     Args:
       P: parameters (tire part used).
@@ -250,18 +293,68 @@ def tire_forces(P: NumpyParams, alpha, kappa, fz, mu):
     k_y = tp["ky_a"] * np.sin(2.0 * np.arctan(fz / tp["ky_b"]))
     d_y = mu * fz * (1.0 + tp["pdy2"] * dfz)
     b_y = k_y / (tp["c_y"] * d_y + EPS_D)
-    fy0 = _magic_formula(b_y, tp["c_y"], d_y, tp["e_y"], alpha)
     # longitudinal
     k_x = tp["kx"] * fz
     d_x = mu * fz * (1.0 + tp["pdx2"] * dfz)
     b_x = k_x / (tp["c_x"] * d_x + EPS_D)
-    fx0 = _magic_formula(b_x, tp["c_x"], d_x, tp["e_x"], kappa)
-    # combined slip weighting functions (shape factors r_Cx1 = r_Cy1 = 1)
-    b_xa = tp["rbx1"] * np.cos(np.arctan(tp["rbx2"] * kappa))
-    g_xa = np.cos(np.arctan(b_xa * alpha))
-    b_yk = tp["rby1"] * np.cos(np.arctan(tp["rby2"] * alpha))
-    g_yk = np.cos(np.arctan(b_yk * kappa))
-    return fx0 * g_xa, fy0 * g_yk
+    # normalised slips, alpha / alpha_pk and kappa / kappa_pk, and their magnitude
+    s_y = alpha * b_y / P.x_peak_y
+    s_x = kappa * b_x / P.x_peak_x
+    s = np.sqrt(s_x * s_x + s_y * s_y + EPS_S * EPS_S)
+    # pure-slip curves at slip s alpha_pk, s kappa_pk: B times that is X s
+    fy0 = _magic_formula(P.x_peak_y, tp["c_y"], d_y, tp["e_y"], s)
+    fx0 = _magic_formula(P.x_peak_x, tp["c_x"], d_x, tp["e_x"], s)
+    return fx0 * s_x / s, fy0 * s_y / s
+
+
+def lift_off(P: NumpyParams, loads):
+    """Tire loads when wheels whose suspension load is negative leave the road.
+
+    The body is lifted by a quasi-static heave h >= 0 (every spring in contact unloads
+    by k_i h) until the wheels left on the road carry the weight:
+    sum_i max(loads_i - k_i h, 0) = m g. Found by iterating on the set of wheels in
+    contact: h from that set's balance, then the set of wheels still pressed down at
+    that h, until the set stops changing (at most four rounds: each removes a wheel).
+
+    Args:
+      P: parameters.
+      loads: (B, 4) [N] corner loads, summing to m g.
+    Returns:
+      (B, 4) [N] loads >= 0 summing to m g.
+    """
+    weight = P.vehicle["mass"] * P.vehicle["g"]
+    k = P.k_spring
+    contact = loads > 0.0
+    h = np.zeros(loads.shape[0], loads.dtype)
+    for _ in range(5):
+        h = np.maximum(((loads * contact).sum(axis=1) - weight) / (k * contact).sum(axis=1),
+                       0.0)
+        contact = loads - k * h[:, None] > 0.0
+    return np.maximum(loads - k * h[:, None], 0.0)
+
+
+def unsprung_transfer(P: NumpyParams, ax, ay):
+    """Load transfer of the unsprung masses (at the wheel-centre height R).
+
+    Moment balance of each axle's unsprung masses (2 m_unsprung) about the ground line
+    under the axle, and of all four about a lateral ground line: the outer wheel of an
+    axle gains 2 m_unsprung R a_y / t, the rear axle gains m_u R a_x / L, shared by its
+    two wheels.
+
+    Args:
+      P: parameters.
+      ax, ay: (B,) [m/s^2] acceleration the transfer follows (the states unsprung_ax,
+        unsprung_ay: that of O, yaw frame, lagged by tau_unsprung).
+    Returns:
+      (B, 4) [N] change of each wheel's load.
+    """
+    v = P.vehicle
+    axle_mass = 2.0 * v["m_unsprung"]
+    rear = (P.wheel_x < 0.0).astype(ax.dtype)
+    lateral = -P.side * axle_mass * v["r_unloaded"] * ay[:, None] / v["track"]
+    longitudinal = (2.0 * rear - 1.0) * 0.5 * P.m_u * v["r_unloaded"] * ax[:, None] / (
+        v["lf"] + v["lr"])
+    return lateral + longitudinal
 
 
 def _body_matrices(P: NumpyParams, w, phi, th):
@@ -308,10 +401,10 @@ def derivative(P: NumpyParams, x, u):
 
     Args:
       P: parameters (cast to the state's dtype if they differ).
-      x: (B, 30) state (column layout in the module docstring).
+      x: (B, 32) state (column layout in the module docstring).
       u: (B, 8) command: steer[4] [rad], torque[4] [N m].
     Returns:
-      xdot: (B, 30) time derivative of ``x`` (units of the column per second).
+      xdot: (B, 32) time derivative of ``x`` (units of the column per second).
       outputs: dict of
         fx, fy: (B, 4) [N] tire forces, wheel frame;
         fz: (B, 4) [N] wheel loads, clipped at 0;
@@ -346,35 +439,44 @@ def derivative(P: NumpyParams, x, u):
     c_p, s_p = np.cos(psi)[:, None], np.sin(psi)[:, None]
     mu = friction(P, x[:, X, None] + c_p * xw - s_p * yw, x[:, Y, None] + s_p * xw + c_p * yw)
 
-    # suspension: corner extension z_i = y_i phi - x_i theta and its rate
+    # suspension: corner extension z_i = y_i phi - x_i theta and its rate; the corner
+    # loads of springs, dampers and bars (they sum to m g: the elastic centre is under
+    # the CG)
     z = phi[:, None] * yw - th[:, None] * xw
     z_dot = p[:, None] * yw - q[:, None] * xw
     bar = P.side * P.k_bar * phi[:, None] / v["track"]
-    fz = np.maximum(P.fz_static - P.k_spring * z - P.c_damp * z_dot - bar, 0.0)
+    corner = P.fz_static - P.k_spring * z - P.c_damp * z_dot - bar
+
+    # body: d(M w)/dt = Q + (Kirchhoff gyroscopic terms | dT/dphi, dT/dtheta), the
+    # gravity part of Q from V_g = m_s g h (cos phi cos theta - 1)
+    w = np.stack([vx, vy, r, p, q], axis=-1)
+    mass, mdot_w, dT_dphi, dT_dth = _body_matrices(P, w, phi, th)
+    mom = np.einsum("bij,bj->bi", mass, w)          # (P_x, P_y, H, p_phi, p_theta)
+    p_x, p_y = mom[:, 0], mom[:, 1]
+    mgh = P.m_s * v["g"] * P.h
+    drag = 0.5 * v["rho_air"] * v["cd_area"] * vx * np.sqrt(vx * vx + V_DRAG * V_DRAG)
+
+    # loads: the unsprung masses' transfer follows the lagged acceleration (a state),
+    # then the wheels with a negative load leave the road
+    transfer = unsprung_transfer(P, x[:, UNSPRUNG_AX], x[:, UNSPRUNG_AY])
+    fz = lift_off(P, corner + transfer)
 
     # tire forces, wheel frame then body axes
     fx, fy = tire_forces(P, alpha, kappa, fz, mu)
     fx_b = c_d * fx - s_d * fy
     fy_b = s_d * fx + c_d * fy
-    drag = 0.5 * v["rho_air"] * v["cd_area"] * vx * np.sqrt(vx * vx + V_DRAG * V_DRAG)
     force_x = fx_b.sum(axis=1) - drag
     force_y = fy_b.sum(axis=1)
     yaw_moment = (xw * fy_b - yw * fx_b).sum(axis=1)
 
-    # generalised suspension and gravity forces on (phi, theta): -dV/dq - dR/dq_dot,
-    # V = 1/2 sum k z^2 + 1/2 (k_arbf + k_arbr) phi^2 + m_s g h (cos phi cos theta - 1),
-    # R = 1/2 sum c z_dot^2, dz_i/dphi = y_i, dz_i/dtheta = -x_i.
-    susp = P.k_spring * z + P.c_damp * z_dot
-    mgh = P.m_s * v["g"] * P.h
-    k_arb = v["k_arb_f"] + v["k_arb_r"]
-    q_phi = -(susp * yw).sum(axis=1) - k_arb * phi + mgh * np.sin(phi) * np.cos(th)
-    q_th = (susp * xw).sum(axis=1) + mgh * np.cos(phi) * np.sin(th)
-
-    # body: d(M w)/dt = Q + (Kirchhoff gyroscopic terms | dT/dphi, dT/dtheta)
-    w = np.stack([vx, vy, r, p, q], axis=-1)
-    mass, mdot_w, dT_dphi, dT_dth = _body_matrices(P, w, phi, th)
-    mom = np.einsum("bij,bj->bi", mass, w)          # (P_x, P_y, H, p_phi, p_theta)
-    p_x, p_y = mom[:, 0], mom[:, 1]
+    # generalised suspension forces by virtual work: the suspension pushes the body at
+    # corner i with its static load plus S_i = fz_i - transfer_i - static_i (what the
+    # tire carries less the unsprung masses' own transfer), so Q_phi = sum S_i dz_i/dphi
+    # = sum S_i y_i and Q_theta = sum S_i dz_i/dtheta = -sum S_i x_i (the static loads
+    # give none); plus gravity
+    s_i = fz - transfer - P.fz_static
+    q_phi = (s_i * yw).sum(axis=1) + mgh * np.sin(phi) * np.cos(th)
+    q_th = -(s_i * xw).sum(axis=1) + mgh * np.cos(phi) * np.sin(th)
     rhs = np.stack([
         force_x + r * p_y,                            # dP/dt + r e_z x P = F
         force_y - r * p_x,
@@ -383,6 +485,10 @@ def derivative(P: NumpyParams, x, u):
         q_th + dT_dth,                                # Lagrange, pitch
     ], axis=-1) - mdot_w
     w_dot = np.linalg.solve(mass, rhs[:, :, None])[:, :, 0]
+    # the lagged acceleration of O in the yaw frame: d(vx, vy)/dt + r e_z x (vx, vy)
+    tau_u = v["tau_unsprung"]
+    unsprung_dot = np.stack([w_dot[:, 0] - r * vy - x[:, UNSPRUNG_AX],
+                             w_dot[:, 1] + r * vx - x[:, UNSPRUNG_AY]], axis=-1) / tau_u
 
     # wheel spin, lagged slips, actuators
     r_e = v["r_eff"]
@@ -410,6 +516,7 @@ def derivative(P: NumpyParams, x, u):
     xdot[:, ALPHA] = alpha_dot
     xdot[:, DELTA] = delta_dot
     xdot[:, TORQUE] = torque_dot
+    xdot[:, [UNSPRUNG_AX, UNSPRUNG_AY]] = unsprung_dot
     outputs = dict(fx=fx, fy=fy, fz=fz, mu=mu, ax=force_x / v["mass"], ay=force_y / v["mass"],
                    yaw_moment=yaw_moment)
     return xdot, outputs
@@ -420,11 +527,11 @@ def rk4_step(P: NumpyParams, x, u, dt):
 
     Args:
       P: parameters.
-      x: (B, 30) state.
+      x: (B, 32) state.
       u: (B, 8) command.
       dt: [s] step.
     Returns:
-      (B, 30) state at t + dt.
+      (B, 32) state at t + dt.
     """
     f = lambda s: derivative(P, s, u)[0]  # noqa: E731
     k1 = f(x)
@@ -439,12 +546,12 @@ def rollout(P: NumpyParams, x0, cmds, dt, n_sub):
 
     Args:
       P: parameters.
-      x0: (B, 30) initial state; its dtype is the computation dtype.
+      x0: (B, 32) initial state; its dtype is the computation dtype.
       cmds: (T, B, 8) commands, one per control step.
       dt: [s] plant (RK4) step.
       n_sub: plant steps per control step.
     Returns:
-      (T, B, 30) states after each control step.
+      (T, B, 32) states after each control step.
     """
     x = np.array(x0)
     cmds = np.asarray(cmds, x.dtype)

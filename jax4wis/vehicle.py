@@ -133,28 +133,29 @@ def wheel_loads(params: VehicleParams, s: VehicleState):
     return params.fz_static + dfz
 
 
-# the proper non-empty subsets of the four wheels, for the heave of ``lift_off``
-_SUBSETS = tuple(tuple(i for i in range(4) if mask >> i & 1) for mask in range(1, 15))
-
-
 def lift_off(params: VehicleParams, loads):
     """(4,) [N] tire loads >= 0 that sum to m g: the wheels whose ``loads`` would be
     negative leave the road.
 
-    The body rises by the quasi-static heave h >= 0 (no heave inertia) at which the
-    wheels still on the road carry the weight: every corner spring unloads by k_i h and
-    sum_i max(loads_i - k_i h, 0) = m g. The left side is convex and decreasing in h, the
-    maximum of the lines sum_{i in S} (loads_i - k_i h) - m g over the subsets S of
-    wheels, so its root is the largest of their roots (sum_S loads_i - m g) / sum_S k_i;
-    the full set's is 0 (``loads`` sum to m g). With every wheel down, h = 0 and the
-    loads are unchanged.
+    ``loads`` must sum to m g (as ``wheel_loads`` do, plus any transfer that sums to
+    zero). The body rises by the quasi-static heave h >= 0 (no heave inertia) at which
+    the wheels still on the road carry the weight: every corner spring unloads by k_i h
+    and sum_i max(loads_i - k_i h, 0) = m g. The left side is convex and decreasing in
+    h, the maximum of the lines sum_{i in S} (loads_i - k_i h) - m g over the sets S of
+    wheels on the road, so its root is the largest of their roots,
+    (sum_S loads_i - m g) / sum_S k_i = -(sum of the loads of the wheels off) / sum_S k_i;
+    with every wheel down it is 0 and the loads are unchanged.
     """
     k = params.spring_rate
-    w = params.mass * params.g
-    h = jnp.zeros_like(loads[..., 0])
-    for sub in _SUBSETS:
-        num = sum(loads[..., i] for i in sub) - w
-        h = jnp.maximum(h, num * (1.0 / sum(k[..., i] for i in sub)))
+    a = [loads[..., i] for i in range(4)]
+    kw = [k[..., i] for i in range(4)]
+    k_all = kw[0] + kw[1] + kw[2] + kw[3]
+    h = jnp.zeros_like(a[0])
+    for i in range(4):
+        h = jnp.maximum(h, -a[i] * (1.0 / (k_all - kw[i])))  # wheel i off
+        h = jnp.maximum(h, (a[i] - params.mass * params.g) * (1.0 / kw[i]))  # only i on
+    for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):  # wheels i and j off
+        h = jnp.maximum(h, -(a[i] + a[j]) * (1.0 / (k_all - kw[i] - kw[j])))
     return jnp.maximum(loads - k * h[..., None], 0.0)
 
 

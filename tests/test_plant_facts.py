@@ -159,7 +159,7 @@ def _moment_terms(p):
 
 def test_braking_in_a_turn_stays_within_friction_on_every_road():
     """Coulomb bound on the whole car: |sum of tire forces| <= mu sum Fz = mu m g (3 %),
-    braking in a turn on mu 0.1-1.2 (the issue measured 1.17 mu g on mu 0.2)."""
+    braking in a turn on mu 0.1-1.2 (before issue 24: 1.17 mu g on mu 0.1, 1.14 on 0.2)."""
     worst = {}
     for mu in (0.1, 0.2, 0.5, 0.85, 1.2):
         st, out = _runs()[f"brake_turn_{mu}"]

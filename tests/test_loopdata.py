@@ -24,7 +24,8 @@ def test_closed_loop_data_rows_are_the_loops_readings_and_commands(tmp_path):
     # the table records what was simulated: the scene in float32
     assert np.isclose(meta["scenarios"]["obstacle_x_m"][1], specs[1]["obstacle_x_m"], rtol=1e-6)
     scen = scenarios.from_spec(specs[1], dtype=np.float32)
-    w = mpc.MPCWeights(q_phi=wspecs[1]["q"], q_y=wspecs[1]["q"], r=wspecs[1]["r"])
+    w = jax.tree.map(lambda v: np.float32(v), mpc.MPCWeights(
+        q_phi=wspecs[1]["q"], q_y=wspecs[1]["q"], r=wspecs[1]["r"]))  # as generate casts
     cfg = closed_loop.LoopConfig(controller="4wisd-dyc", estimator="oracle",
                                  dyc=dyc.DYCConfig(mu_mode="oracle"))
     log = jax.jit(lambda sc, w: closed_loop.simulate(VehicleParams(), w, sc, 50, cfg)[1])(
@@ -32,7 +33,10 @@ def test_closed_loop_data_rows_are_the_loops_readings_and_commands(tmp_path):
     ch = list(sensors.CHANNELS)
     np.testing.assert_allclose(sens[1, :, ch.index("yaw_rate")], np.asarray(log.r), atol=1e-6)
     np.testing.assert_allclose(sens[1, :, ch.index("vx")], np.asarray(log.vx), rtol=1e-6)
-    np.testing.assert_allclose(inputs[1, :, :4], np.asarray(log.steer_cmd), atol=1e-7)
+    # float32 rounding of the batched run against the single one grows over the steps
+    # (4e-6 relative by step 45 on the plant of issue 24); a misaligned row is ~1e-3 rad off
+    np.testing.assert_allclose(inputs[1, :, :4], np.asarray(log.steer_cmd), rtol=1e-5,
+                               atol=1e-7)
     np.testing.assert_allclose(inputs[1, :, 4:], np.asarray(log.torque_cmd), rtol=1e-5,
                                atol=1e-3)
     # the format the LSTM's training reads

@@ -210,3 +210,19 @@ def test_a_run_that_goes_non_finite_exits_1_with_its_results(capsys, tmp_path, m
     assert code == 1 and "non-finite" in err and len(err.strip().splitlines()) == 1, err
     res = json.loads((out / "results.json").read_text())
     assert res["runs"][0]["metrics"] is None
+
+
+def test_simulate_defaults_are_reproduces():
+    """The first command a user tries runs the loop every reproduce run uses."""
+    from jax4wis import mpc
+    from jax4wis.apps import reproduce
+
+    a = cli._build_parser().parse_args(["simulate", "--out", "x"])
+    weights, cfg = cli.simulate_config(a)
+    assert weights == mpc.TUNED
+    assert cfg == reproduce.loop_config("4wisd-dyc", "oracle", False)
+    a = cli._build_parser().parse_args(["simulate", "--out", "x", "--weights", "paper",
+                                        "--mu-mode", "nominal", "--keep-running-off-road"])
+    weights, cfg = cli.simulate_config(a)
+    assert weights == mpc.MPCWeights() and cfg.dyc.mu_mode == "nominal"
+    assert not cfg.stop_off_road

@@ -225,10 +225,15 @@ def _build_parser():
     c.add_argument("--ekf-covariance", choices=("paper", "matched"), default="paper",
                    help="EKF noise covariances: paper (as printed) or matched (R = Table V "
                    "case-1 variances, (100 N)^2 per step on the forces)")
-    c.add_argument("--weights", choices=("paper", "tuned"), default="paper",
-                   help="MPC weights: paper (Q=1, R=1000) or tuned (Q=50, R=1)")
-    c.add_argument("--mu-mode", choices=("nominal", "estimated", "oracle"), default="nominal",
-                   help="friction the DYC's yaw-rate bound uses (default nominal 0.85)")
+    c.add_argument("--weights", choices=("paper", "tuned"), default="tuned",
+                   help="MPC weights: tuned (Q=50, R=1; the default, as reproduce's) or paper "
+                   "(Q=1, R=1000, which on our plant move the wheels too little)")
+    c.add_argument("--mu-mode", choices=("nominal", "estimated", "oracle"), default="oracle",
+                   help="friction the DYC's yaw-rate bound uses: oracle (the true one under "
+                   "the tires; the default, as reproduce's), nominal (0.85) or estimated")
+    c.add_argument("--keep-running-off-road", action="store_true",
+                   help="go on simulating a car that has left the road (by default, as in "
+                   "reproduce, a run is frozen there: its outcome is decided)")
     c.add_argument("--speed-kmh", type=_speed, default=80.0,
                    help="initial and target speed [km/h] (default 80)")
     c.add_argument("--seconds", type=_duration(), default=10.0,
@@ -572,6 +577,23 @@ def _load_lstm(path):
     return est, path
 
 
+def simulate_config(a):
+    """(MPC weights, LoopConfig) of ``simulate``'s arguments: with the default flags,
+    those of every ``reproduce`` run (``apps.reproduce.loop_config``, ``mpc.TUNED``)."""
+    import dataclasses
+
+    from jax4wis import ekf, mpc
+    from jax4wis.apps import reproduce
+
+    weights = mpc.MPCWeights() if a.weights == "paper" else mpc.TUNED
+    cfg = reproduce.loop_config(a.controller, a.estimator, False)
+    cfg = dataclasses.replace(
+        cfg, noise_case=a.noise_case, stop_off_road=not a.keep_running_off_road,
+        dyc=dataclasses.replace(cfg.dyc, mu_mode=a.mu_mode),
+        ekf=ekf.EKFConfig() if a.ekf_covariance == "paper" else ekf.EKFConfig.matched())
+    return weights, cfg
+
+
 def _cmd_simulate(a):
     import dataclasses
 
@@ -579,18 +601,14 @@ def _cmd_simulate(a):
     import jax.numpy as jnp
     import numpy as np
 
-    from jax4wis import closed_loop, dyc, ekf, metrics, mpc, scenarios
+    from jax4wis import closed_loop, metrics, scenarios
     from jax4wis.apps import plots
     from jax4wis.params import VehicleParams
 
     if a.patch[1] <= a.patch[0]:
         raise UsageError(f"--patch: end {a.patch[1]} must be beyond start {a.patch[0]}")
     params = VehicleParams()
-    weights = mpc.MPCWeights() if a.weights == "paper" else mpc.TUNED
-    ekf_cfg = ekf.EKFConfig() if a.ekf_covariance == "paper" else ekf.EKFConfig.matched()
-    cfg = closed_loop.LoopConfig(controller=a.controller, estimator=a.estimator,
-                                 dyc=dyc.DYCConfig(mu_mode=a.mu_mode), noise_case=a.noise_case,
-                                 ekf=ekf_cfg)
+    weights, cfg = simulate_config(a)
     lstm_est, lstm_path = None, None
     if a.estimator == "lstm":
         lstm_est, lstm_path = _load_lstm(a.lstm)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -59,9 +60,16 @@ def _temp_prefix(path) -> str:
     return ".tmp-" + os.path.basename(path) + "-"
 
 
+#: what follows ``.tmp-<name>-`` in a temporary folder's name: its owner's process id,
+#: mkdtemp's random part (no "-"), and ".old" for the trash of a swap
+_TEMP_TAIL = re.compile(r"pid(\d+)-[A-Za-z0-9_]+(\.old)?")
+
+
 def stale_temp_folders(path) -> list:
-    """Temporary siblings of ``path`` left by runs that were killed: ``.tmp-<name>-<pid>-*``
-    whose process no longer exists, and ``*.old`` trash of an interrupted swap."""
+    """Temporary siblings of ``path`` left by runs that were killed:
+    ``.tmp-<name>-pid<PID>-<random>`` (and its ``.old`` trash of a swap) whose process no
+    longer exists. The pattern is matched whole, so another output's folders (``name-2``)
+    are never taken for these."""
     path = os.path.abspath(path)
     parent, prefix = os.path.dirname(path), _temp_prefix(path)
     out = []
@@ -70,15 +78,9 @@ def stale_temp_folders(path) -> list:
     except OSError:
         return out
     for n in names:
-        if not n.startswith(prefix):
-            continue
-        full = os.path.join(parent, n)
-        if n.endswith(".old"):
-            out.append(full)
-            continue
-        pid = n[len(prefix):].split("-", 1)[0]
-        if pid.isdigit() and not _pid_alive(int(pid)):
-            out.append(full)
+        m = _TEMP_TAIL.fullmatch(n[len(prefix):]) if n.startswith(prefix) else None
+        if m and not _pid_alive(int(m.group(1))):
+            out.append(os.path.join(parent, n))
     return out
 
 
@@ -91,7 +93,7 @@ def temp_sibling(path) -> str:
     os.makedirs(parent, exist_ok=True)
     for old in stale_temp_folders(path):
         shutil.rmtree(old, ignore_errors=True)
-    tmp = tempfile.mkdtemp(prefix=f"{_temp_prefix(path)}{os.getpid()}-", dir=parent)
+    tmp = tempfile.mkdtemp(prefix=f"{_temp_prefix(path)}pid{os.getpid()}-", dir=parent)
     _apply_umask(tmp)
     return tmp
 
@@ -107,7 +109,7 @@ def _adopt(path, resume: dict):
                     continue
         except (OSError, ValueError):
             continue
-        new = tempfile.mkdtemp(prefix=f"{_temp_prefix(os.path.abspath(path))}{os.getpid()}-",
+        new = tempfile.mkdtemp(prefix=f"{_temp_prefix(os.path.abspath(path))}pid{os.getpid()}-",
                                dir=os.path.dirname(os.path.abspath(path)))
         os.rmdir(new)
         os.rename(old, new)

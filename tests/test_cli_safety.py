@@ -179,15 +179,17 @@ def test_train_refuses_an_unrelated_folder_and_names_its_flags(data, tmp_path):
 
 
 def test_stale_temp_folders_are_removed_and_outputs_follow_the_umask(tmp_path):
-    stale = tmp_path / ".tmp-out-999999999-abcd"   # a pid no process has
+    stale = tmp_path / ".tmp-out-pid999999999-abcd"   # a pid no process has
     stale.mkdir()
     (stale / "half.npz").write_bytes(b"0" * 1000)
+    other = tmp_path / ".tmp-out-2-pid999999999-abcd"  # another output's (out-2): kept
+    other.mkdir()
     out = tmp_path / "out"
     p = subprocess.run(["sh", "-c", 'umask 022 && exec "$@"', "sh", *CMD, "open-loop",
                         "--manoeuvre", "step", "--seconds", "0.2", "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
-    assert not stale.exists()
+    assert not stale.exists() and other.exists()
     assert os.stat(out).st_mode & 0o777 == 0o755
     assert os.path.isfile(out / rundir.MARKER)
 

@@ -204,7 +204,7 @@ def batch_placement(batch):
 def _sequences(data_dir, scenarios, config, batch):
     """Whole sequences of ``scenarios`` in batches of ``batch`` (the last padded with copies
     of its first row, so one compiled shape serves all): yields (x, y, n_real)."""
-    meta = _metadata(data_dir)
+    meta = datagen.read_metadata(data_dir)
     t = meta["samples_per_scenario"]
     ld = datagen.WindowLoader(data_dir, t, batch, input_channels=config.input_channels,
                               target_channels=config.target_channels, scenarios=list(scenarios),
@@ -224,10 +224,6 @@ class ResumeError(ValueError):
     def __init__(self, reason, remedy="use another out_dir, or resume=False to start over"):
         super().__init__(f"{reason}; {remedy}")
         self.reason = reason
-
-
-def _metadata(data_dir):
-    return datagen.read_metadata(data_dir)
 
 
 def _check_rate(meta, config, data_dir):
@@ -304,7 +300,7 @@ def evaluate(est: lstm.Estimator, data_dir, scenarios=None, batch=64, noise_case
       "scenarios": n, "samples": T per scenario, "samples_total": n * T}``; the fx/fy keys
       appear when those channels are targets.
     """
-    meta = _metadata(data_dir)
+    meta = datagen.read_metadata(data_dir)
     _check_rate(meta, est.config, data_dir)
     n_all = meta["scenarios_written"]
     scenarios = list(range(n_all)) if scenarios is None else [int(s) for s in scenarios]

@@ -84,10 +84,11 @@ def test_no_reference_outside_the_repository():
     outside the repository."""
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
                            check=True).stdout.split()
-    needles = ("../shared", "DESIGN.md", "STYLE.md", "LAYOUT-SKETCH")
+    # spelt in pieces, so this file does not itself hold the references it looks for
+    needles = ("../" + "shared", "DESIGN" + ".md", "STYLE" + ".md", "LAYOUT" + "-SKETCH")
     hits = []
     for f in files:
-        if f == "tests/test_layout.py" or not f.endswith((".py", ".md", ".toml", ".txt",
+        if not f.endswith((".py", ".md", ".toml", ".txt",
                                                          ".cfg", ".json", ".sh")):
             continue
         text = open(os.path.join(ROOT, f), errors="replace").read()

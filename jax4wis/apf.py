@@ -42,17 +42,27 @@ class Scene:
     lane_y: jax.Array = _f(0.0)        # [m] Y_c, centre of the ego lane
     edge_right: jax.Array = _f(-1.75)  # [m] right road edge
     edge_left: jax.Array = _f(5.25)    # [m] left road edge
-    a_obs: jax.Array = _f(0.25)        # [-] A_o, obstacle peak (fields are dimensionless)
+    a_obs: jax.Array = _f(0.35)        # [-] A_o, obstacle peak (fields are dimensionless)
     # [m] obstacle field longitudinal spread: 2 sigma_x = the paper's 50 m safety distance.
     # 20 m gave a reference whose peak lateral acceleration (10.3 m/s^2) exceeds what a
     # dry road gives (0.85 g = 8.3); 25 m asks 7.5 (sim/mpc_weights.py prints it)
     sigma_x: jax.Array = _f(25.0)
-    sigma_y: jax.Array = _f(1.0)       # [m] obstacle field lateral spread
+    sigma_y: jax.Array = _f(1.2)       # [m] obstacle field lateral spread
     a_lane: jax.Array = _f(-0.25)      # [-] A_l < 0: a valley that keeps the ego lane
     sigma_lane: jax.Array = _f(2.0)    # [m] lane field spread
     a_road: jax.Array = _f(0.01)       # [m^2] A_r, road-edge barrier
     gamma_v: jax.Array = _f(0.1)       # [s/m^2] slope scale of the velocity field
     v_desired: jax.Array = _f(25.0)    # [m/s] v_d (> v_x, so the field pulls forward)
+    # [m/s^2] the reference's lateral acceleration bound: its heading turns at most at
+    # a_lat_max / v_x (``local_path``); ``for_speed`` sets it from the friction the
+    # planner assumes
+    a_lat_max: jax.Array = _f(0.8 * 0.85 * 9.81)
+    car_half_width: jax.Array = _f(0.925)  # [m] the car's half width, for the edge bound
+    # the friction map the planner knows (``params.RoadParams``; None: it assumes the
+    # friction behind ``a_lat_max`` everywhere). With a map, the bound at a point is
+    # ACCEL_SHARE g times the lowest friction the next LOOK_S seconds of road ahead
+    # (``friction_ahead``), so a path is gentle before and over a low-friction patch
+    plan_road: object = struct.field(default=None)
 
 
 def potential(scene: Scene, x, y, vx):
@@ -77,27 +87,96 @@ def heading(scene: Scene, x, y, vx):
     return jnp.arctan2(fy, fx)
 
 
-def local_path(scene: Scene, x0, y0, vx, n: int, dt):
-    """Reference (phi, Y) over the next ``n`` steps of ``dt`` [s] from (x0, y0) (eq. 12).
+#: [s] how far ahead a planner that knows the friction map looks (``friction_ahead``)
+LOOK_S = 1.0
+
+
+def friction_ahead(road, x, y, vx, look_s=LOOK_S, half_track=0.9):
+    """[-] the lowest friction over the next ``look_s`` seconds of road at speed vx from
+    (x, y): the mean of the two wheel tracks (y +- half_track), at 9 points ahead."""
+    from jax4wis import road as road_mod
+    xs = x + jnp.maximum(vx, 0.1) * look_s * jnp.linspace(0.0, 1.0, 9)
+    mu = 0.5 * (road_mod.friction(road, xs, y - half_track)
+                + road_mod.friction(road, xs, y + half_track))
+    return jnp.min(mu)
+
+
+def lateral_bound(scene: Scene, x, y, vx):
+    """[m/s^2] the reference's lateral-acceleration bound at (x, y): ``a_lat_max``, or
+    with a known friction map ACCEL_SHARE g ``friction_ahead``."""
+    if scene.plan_road is None:
+        return scene.a_lat_max
+    return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx)
+
+
+def turn(scene: Scene, phi, x, y, vx, dt):
+    """The planner's heading after ``dt`` [s]: ``phi`` turned toward the field's heading
+    at (x, y) by at most ``a / vx * dt``, a = ``lateral_bound`` (a path along it asks at
+    most a of lateral acceleration at speed vx)."""
+    target = heading(scene, x, y, vx)
+    a = lateral_bound(scene, x, y, vx)
+    # and never toward a road edge faster than the car could still stop its lateral
+    # motion before its side reaches the edge (v sin phi)^2 <= 2 a_lat_max room
+    vxs = jnp.maximum(vx, 0.1)
+    room_l = jnp.maximum(scene.edge_left - scene.car_half_width - y, 0.0)
+    room_r = jnp.maximum(y - scene.edge_right - scene.car_half_width, 0.0)
+    up = jnp.arcsin(jnp.minimum(jnp.sqrt(2.0 * a * room_l) / vxs, 1.0))
+    lo = -jnp.arcsin(jnp.minimum(jnp.sqrt(2.0 * a * room_r) / vxs, 1.0))
+    target = jnp.clip(target, lo, up)
+    err = jnp.arctan2(jnp.sin(target - phi), jnp.cos(target - phi))
+    lim = a / jnp.maximum(vx, 0.1) * dt
+    return phi + jnp.clip(err, -lim, lim)
+
+
+def local_path(scene: Scene, x0, y0, vx, n: int, dt, phi0=0.0):
+    """Reference (phi, Y) over the next ``n`` steps of ``dt`` [s] from (x0, y0) (eq. 12),
+    starting at heading ``phi0`` [rad] (the planner's heading, ``turn``).
+
+    Each step turns the heading toward the field's (eq. 11) within the lateral
+    acceleration bound (``turn``), then moves along it at the current speed.
 
     Returns:
-      phi: (n,) [rad] reference yaw angles at steps 1..n.
-      y: (n,) [m] reference lateral positions at steps 1..n.
+      phi: (n,) [rad] reference yaw angles over steps 1..n.
+      y: (n,) [m] reference lateral positions at the end of steps 1..n.
       x: (n,) [m] their X positions.
     """
     vx = jnp.maximum(vx, 0.1)
 
     def body(c, _):
-        x, y = c
-        phi = heading(scene, x, y, vx)
+        x, y, phi = c
+        phi = turn(scene, phi, x, y, vx, dt)
         x, y = x + vx * jnp.cos(phi) * dt, y + vx * jnp.sin(phi) * dt
-        return (x, y), (heading(scene, x, y, vx), y, x)
+        return (x, y, phi), (phi, y, x)
 
-    _, (phi, y, x) = jax.lax.scan(body, (jnp.asarray(x0), jnp.asarray(y0)), None, length=n)
+    init = (jnp.asarray(x0), jnp.asarray(y0), jnp.asarray(phi0, jnp.result_type(x0, float)))
+    _, (phi, y, x) = jax.lax.scan(body, init, None, length=n)
     return phi, y, x
 
 
-def global_path(scene: Scene, x0, y0, vx, seconds, dt=0.01):
+def global_path(scene: Scene, x0, y0, vx, seconds, dt=0.01, phi0=0.0):
     """The whole reference path from the start, for plots and departure metrics."""
     n = int(round(seconds / dt))
-    return local_path(scene, x0, y0, vx, n, dt)
+    return local_path(scene, x0, y0, vx, n, dt, phi0)
+
+
+#: [s] the obstacle field's longitudinal spread in time: sigma_x = TAU_X v (25 m at
+#: 80 km/h, where 2 sigma_x is the paper's 50 m safety distance)
+TAU_X = 1.125
+#: v_d = (1 + LEAD) v: the paper's 25 m/s at 80 km/h; the velocity field's forward pull
+#: gamma_v (v_d - v_x) then scales with the speed, so the field's path scales with it
+LEAD = 0.125
+#: the share of the assumed friction the reference may ask as lateral acceleration
+ACCEL_SHARE = 0.8
+
+
+G = 9.81  # [m/s^2]
+
+
+def for_speed(speed, mu_plan=0.85, **fields) -> Scene:
+    """The scene for a car planned to drive at ``speed`` [m/s] on a road whose friction
+    it takes to be ``mu_plan``: sigma_x = TAU_X speed, v_d = (1 + LEAD) speed,
+    a_lat_max = ACCEL_SHARE mu_plan g; ``fields`` set the rest (e.g. ``obstacle_x``, or
+    ``plan_road`` for a planner that knows the friction map)."""
+    speed = jnp.asarray(speed, jnp.result_type(float))
+    return Scene(sigma_x=TAU_X * speed, v_desired=(1.0 + LEAD) * speed,
+                 a_lat_max=ACCEL_SHARE * jnp.asarray(mu_plan, speed.dtype) * G, **fields)

@@ -16,7 +16,14 @@ One pure control step (100 Hz) of ``step`` runs, in order:
    and the LSTM read, keyed by the scenario's ``noise_seed``; the MPC and DYC read
    position, heading, speed and yaw rate noise-free (the paper adds noise to the
    estimators' inputs only);
-2. the APF reference (phi, Y) over the MPC horizon from the car's position;
+2. the APF reference (phi, Y) over the MPC horizon (``mpc.dt_pred`` apart) from the
+   car's position (eq. 12), starting at the plan's heading. The plan is the path the
+   planner keeps for itself (its Y at the car's X and its heading, in the carry): its
+   heading turns toward the field's at the plan's own point, within the scene's
+   lateral-acceleration bound (``apf.turn``), so it is the path ``apf.global_path``
+   draws. Read at the car's position instead (as eq. 11-12 alone would), a car that
+   lags the path laterally sees a steeper field and overshoots it (docs/design.md
+   section 5);
 3. the LTV-MPC steer angles (front only for ``fws``); a QP that did not converge
    holds the previous steer and is counted;
 4. for ``4wisd-dyc``, the sliding-mode yaw moment and its torque split;
@@ -110,6 +117,8 @@ class Carry(NamedTuple):
     ekf: object           # ekf.State for ``estimator="ekf"``, else ()
     lstm: object          # the LSTM carry for ``estimator="lstm"``, else ()
     off_road: jax.Array   # bool, the run was frozen (``LoopConfig.stop_off_road``)
+    y_plan: jax.Array     # [m] the planned path's Y at the car's X
+    phi_plan: jax.Array   # [rad] and its heading (``apf.turn``)
 
 
 class Log(NamedTuple):
@@ -181,7 +190,7 @@ def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig, lstm_est=None) 
     c = Carry(plant=s0, u_prev=jnp.zeros(4, s0.vx.dtype), warm=warm, r_t=z, integ=z,
               beta_hat=z, torque_prev=jnp.zeros(4, s0.vx.dtype),
               k=jnp.zeros((), jnp.int32), ekf=est_ekf, lstm=est_lstm,
-              off_road=jnp.zeros((), bool))
+              off_road=jnp.zeros((), bool), y_plan=s0.y, phi_plan=s0.psi)
     return _on_scenario_axes(c, scen.speed)
 
 
@@ -257,7 +266,9 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
         params, cfg, c, s, out, key, scen.noise_gain, lstm_est)
 
     mcfg = cfg.mpc_config
-    phi_r, y_r, _ = apf.local_path(scen.scene, s.x, s.y, s.vx, mcfg.n_pred, dt)
+    phi_r, y_r, _ = apf.local_path(scen.scene, s.x, s.y, s.vx, mcfg.n_pred, mcfg.dt_pred,
+                                   c.phi_plan)
+    phi_plan = apf.turn(scen.scene, c.phi_plan, s.x, c.y_plan, s.vx, dt)
     ref = jnp.stack([phi_r, y_r], axis=1).reshape(-1)
     x0 = jnp.stack([s.vx, vy_hat, s.r, s.psi, s.y])
     active = ~c.off_road if cfg.stop_off_road else None
@@ -299,7 +310,8 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
               off_road=c.off_road)
     carry = Carry(plant=s_next, u_prev=u, warm=mpc.shift(mcfg, res), r_t=r_t, integ=integ,
                   beta_hat=beta_hat, torque_prev=torque, k=c.k + 1, ekf=est_ekf, lstm=est_lstm,
-                  off_road=off_road)
+                  off_road=off_road, y_plan=c.y_plan + (s_next.x - s.x) * jnp.tan(phi_plan),
+                  phi_plan=phi_plan)
     return carry, log
 
 

@@ -151,7 +151,9 @@ def scenario_specs(n: int, seed: int) -> list[dict]:
 
 
 def loop_config(setup: Setup) -> closed_loop.LoopConfig:
-    m = mpc.MPCConfig()
+    """The tuning runs' loop: the start's weights (``mpc.TUNED``) at their 0.01 s
+    prediction step."""
+    m = mpc.MPCConfig(dt_pred=mpc.MPCConfig.dt)
     if setup.qp_tol is not None:
         m = dataclasses.replace(m, qp=m.qp.replace(tol=setup.qp_tol,
                                                    maxiter=max(m.qp.maxiter, 3000)))

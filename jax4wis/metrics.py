@@ -67,7 +67,10 @@ def compute(log, scene: apf.Scene, speed, params, dt, seconds):
     left = bool(np.any(wheel_y < float(scene.edge_right)) or np.any(wheel_y > float(scene.edge_left)))
     beta = g["beta"]
     beta_dot = np.gradient(beta, dt)
-    rmse = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=0))  # noqa: E731  (eq. 57, k = T)
+    # eq. 57 over the steps before a run was frozen off the road (after it, the held
+    # state's forces say nothing about the estimator)
+    live = g["off_road"] == 0 if "off_road" in g else np.ones(len(g["x"]), bool)
+    rmse = lambda a, b: np.sqrt(np.mean((a[live] - b[live]) ** 2, axis=0))  # noqa: E731
     rx, ry = rmse(g["fx"], g["fx_hat"]), rmse(g["fy"], g["fy_hat"])
     steer_rate = np.diff(g["delta"], axis=0) / dt
     return {
@@ -81,6 +84,7 @@ def compute(log, scene: apf.Scene, speed, params, dt, seconds):
         "max_abs_beta_deg": float(np.rad2deg(np.max(np.abs(beta)))),
         "rmse_fx_N": {w: float(v) for w, v in zip(WHEELS, rx)},
         "rmse_fy_N": {w: float(v) for w, v in zip(WHEELS, ry)},
+        "rmse_steps": int(np.sum(live)),
         "qp_not_converged_steps": int(np.sum((g["qp_status"] != 1) & (g["off_road"] == 0))
                                       if "off_road" in g else np.sum(g["qp_status"] != 1)),
         "frozen_off_road_steps": int(np.sum(g["off_road"] > 0)) if "off_road" in g else 0,

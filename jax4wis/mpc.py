@@ -17,11 +17,13 @@ d = dt (f(x0, u0) - A x0 - B u0), which eq. 27-28 drop (without it the predictio
 vx drifts by the whole longitudinal acceleration).
 
 Linearised with ``jax.jacfwd`` at the current state and previous input (eq. 27),
-Euler-discretised (eq. 28), augmented with the previous input (eq. 29-30) and condensed
+Euler-discretised (eq. 28) with a prediction step ``dt_pred`` (0.05 s) longer than the
+100 Hz control period (the QP is solved every period and its first move applied), augmented with the previous input (eq. 29-30) and condensed
 over the horizon (eq. 33): Y_p = F x~ + H dU + E. The QP (eq. 34-38) over z = dU has
 hard bounds on u and du; the output bounds |phi_k| <= phi_max, |Y_k| <= y_max are soft
 (a slack with a quadratic penalty, eliminated in closed form inside the ADMM solver,
-``qp.Soft``), so the QP is never infeasible.
+``qp.Soft``), so the QP is never infeasible. Beyond the paper, the cost also penalises
+each axle's toe (left minus right steer), which the tracking terms cannot see.
 """
 
 from __future__ import annotations
@@ -37,8 +39,10 @@ from jax4wis.params import VehicleParams
 
 NX, NU, NY = 5, 4, 2
 #: the MPC's QP settings: tolerance 1e-3 (with polishing the first move is within 1e-3
-#: deg of OSQP's), at most 300 iterations, and rho 10 for the stage with soft rows
-MPC_QP = qp.QPSettings(tol=1e-3, maxiter=300, rho=0.1, rho_soft=10.0)
+#: deg of OSQP's), at most 300 iterations, rho 10 for the stage with soft rows, and
+#: under vmap the compacting batch solver (``qp.solve_batch``: 247 against 64 simulated
+#: scenario-seconds per second at batch 1024 on 2 CPU cores, bench/README.md)
+MPC_QP = qp.QPSettings(tol=1e-3, maxiter=300, rho=0.1, rho_soft=10.0, compact=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,9 +50,15 @@ class MPCConfig:
     """Static MPC settings (paper values as defaults).
 
     Attributes:
-      dt: [s] control period.
+      dt: [s] control period (how often the QP is solved and its first move applied).
+      dt_pred: [s] prediction step: the model is discretised, the reference sampled and
+        a move held over this step, so the horizon is Np dt_pred (0.8 s by default). The
+        paper's Q = 1, R = 1000 need it: at dt_pred = dt = 0.01 s the 0.16 s horizon
+        sees too little of the path and the car leaves the road (docs/design.md
+        section 8).
       n_pred, n_ctrl: prediction horizon Np and control horizon Nu.
-      u_max: [rad] |delta_i|; du_max: [rad/s] steer-rate bound (times dt per step).
+      u_max: [rad] |delta_i|; du_max: [rad/s] steer-rate bound: the first move (applied
+        within one control period) at most du_max dt, later moves du_max dt_pred.
       phi_max: [rad] |phi| over the horizon (soft); y_max: [m] |Y| (soft).
       slack_weight: soft-output penalty w_s d^2 on a violation d, w_s = slack_weight x
         P's mean diagonal.
@@ -57,6 +67,7 @@ class MPCConfig:
     """
 
     dt: float = 0.01
+    dt_pred: float = 0.05
     n_pred: int = 16
     n_ctrl: int = 4
     u_max: float = units.deg(21.0)
@@ -70,9 +81,12 @@ class MPCConfig:
     def __post_init__(self):
         if not 0 < self.n_ctrl <= self.n_pred:
             raise ValueError(f"need 0 < Nu <= Np, got Nu={self.n_ctrl}, Np={self.n_pred}")
-        for name in ("dt", "u_max", "du_max", "phi_max", "y_max", "slack_weight"):
+        for name in ("dt", "dt_pred", "u_max", "du_max", "phi_max", "y_max", "slack_weight"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.dt_pred < self.dt - 1e-12:
+            raise ValueError(f"dt_pred {self.dt_pred} must be >= the control period dt "
+                             f"{self.dt}")
         if len(self.steer_mask) != 4:
             raise ValueError("steer_mask: needs 4 entries, WHEELS order")
 
@@ -94,11 +108,16 @@ class MPCWeights:
     q_phi: jax.Array = struct.field(default=1.0)   # [1/rad^2] yaw-angle error (paper Q = 1)
     q_y: jax.Array = struct.field(default=1.0)     # [1/m^2] lateral-position error (paper Q = 1)
     r: jax.Array = struct.field(default=1000.0)    # [1/rad^2] steer increment (paper R = 1000)
+    # [1/rad^2] toe: (delta_FL - delta_FR)^2 + (delta_RL - delta_RR)^2 at each step of the
+    # control horizon. Not in the paper: a left-right symmetric toe makes no lateral force
+    # or yaw moment in the control model, so without it the steer drifts there unseen
+    # (the tires then fight each other; docs/design.md section 8)
+    toe: jax.Array = struct.field(default=1000.0)
 
 
-#: SI-unit weights to compare with the paper's (whose Q = 1, R = 1000 give a condensed
-#: Hessian of almost exactly 2000 I and tiny moves); with them the steer-rate bound binds.
-TUNED = MPCWeights(q_phi=50.0, q_y=50.0, r=1.0)
+#: the weights of the earlier default (Q = 50, R = 1 with a 0.01 s prediction step):
+#: aggressive, the steer-rate bound binds; kept as a named option (``--weights tuned``)
+TUNED = MPCWeights(q_phi=50.0, q_y=50.0, r=1.0, toe=50.0)
 
 
 def model(params: VehicleParams, x, u, fx_hat):
@@ -185,18 +204,24 @@ def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_pre
     qdiag = jnp.tile(jnp.stack([w.q_phi, w.q_y]), npred)
     mask = jnp.tile(jnp.asarray(cfg.steer_mask, h_mat.dtype), cfg.n_ctrl)
     hm = h_mat * mask[None, :]
-    p = 2.0 * (hm.T @ (qdiag[:, None] * hm) + w.r * jnp.eye(nu, dtype=h_mat.dtype))
-    q = -2.0 * hm.T @ (qdiag * (ref - free))
     # input magnitude: u_k = u_prev + sum_{i<=k} du_i, k < Nu
     tri = jnp.kron(jnp.tril(jnp.ones((cfg.n_ctrl, cfg.n_ctrl))), jnp.eye(NU)) * mask[None, :]
+    # toe of u_k: T u_k, T = [[1, -1, 0, 0], [0, 0, 1, -1]]
+    tmat = jnp.asarray([[1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]], h_mat.dtype)
+    toe_z = jnp.kron(jnp.eye(cfg.n_ctrl, dtype=h_mat.dtype), tmat) @ tri
+    toe_0 = jnp.tile(tmat @ u_prev, cfg.n_ctrl)
+    p = 2.0 * (hm.T @ (qdiag[:, None] * hm) + w.r * jnp.eye(nu, dtype=h_mat.dtype)
+               + w.toe * toe_z.T @ toe_z)
+    q = -2.0 * hm.T @ (qdiag * (ref - free)) + 2.0 * w.toe * toe_z.T @ toe_0
     up = jnp.tile(u_prev, cfg.n_ctrl)
     lim = jnp.where(mask > 0, cfg.u_max, jnp.inf)
-    # increments (masked wheels are pinned to 0)
-    dmax = cfg.du_max * cfg.dt * mask
+    # increments (masked wheels are pinned to 0): the first within one control period
+    step_max = jnp.asarray([cfg.dt] + [cfg.dt_pred] * (cfg.n_ctrl - 1), h_mat.dtype)
+    x_scale = jnp.repeat(cfg.du_max * step_max, NU)
+    dmax = x_scale * mask
     a = jnp.concatenate([tri, jnp.eye(nu, dtype=h_mat.dtype)], 0)
     lo = jnp.concatenate([-lim - up, -dmax])
     hi = jnp.concatenate([lim - up, dmax])
-    x_scale = jnp.full((nu,), cfg.du_max * cfg.dt, h_mat.dtype)
     y_max = jnp.tile(jnp.asarray([cfg.phi_max, cfg.y_max], h_mat.dtype), npred - 1)
     ws = cfg.slack_weight * jnp.mean(jnp.diag(p))
     soft = qp.Soft(S=hm[2:], ls=-y_max - free[2:], us=y_max - free[2:],
@@ -222,6 +247,16 @@ def solve(cfg: MPCConfig, p, q, a, lo, hi, x_scale, soft, warm=None, maxiter=Non
     return res, active
 
 
+def qp_data(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_hat, ref):
+    """The QP of one MPC step (``build_qp``'s outputs) from the state, the previous
+    steer, the estimated longitudinal forces and the reference (arguments as ``step``)."""
+    a, b, f0 = linearize(params, x0, u_prev, fx_hat)
+    ad, bd, d = discretize(a, b, f0, x0, u_prev, cfg.dt_pred)
+    f_mat, h_mat, e_vec = condense(*augment(ad, bd, d), cfg.n_pred, cfg.n_ctrl)
+    xa0 = jnp.concatenate([x0, u_prev])
+    return build_qp(cfg, w, f_mat, h_mat, e_vec, xa0, ref, u_prev)
+
+
 def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_hat, ref,
          warm=None, active=None):
     """One MPC step.
@@ -230,7 +265,8 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
       x0: (5,) [vx, v_hat_y, r, phi, Y] current (estimated) state.
       u_prev: (4,) [rad] steer applied in the last period.
       fx_hat: (4,) [N] estimated longitudinal tire forces.
-      ref: (2 Np,) [rad, m] stacked reference [phi_1, Y_1, ..., phi_Np, Y_Np].
+      ref: (2 Np,) [rad, m] stacked reference [phi_1, Y_1, ..., phi_Np, Y_Np] at the
+        prediction steps (``dt_pred`` apart).
       warm: previous step's QPResult, shifted by one move (see ``shift``), or None.
       active: optional bool; False skips the ADMM iterations (a problem of a batch that
         no longer matters, e.g. a car that has left the road, then does not hold the
@@ -242,11 +278,7 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
       holds ``u_prev`` (the caller counts ``result.status != SOLVED``); ``soft_active``
       says an output bound needed its penalty (the "slack used" count).
     """
-    a, b, f0 = linearize(params, x0, u_prev, fx_hat)
-    ad, bd, d = discretize(a, b, f0, x0, u_prev, cfg.dt)
-    f_mat, h_mat, e_vec = condense(*augment(ad, bd, d), cfg.n_pred, cfg.n_ctrl)
-    xa0 = jnp.concatenate([x0, u_prev])
-    p, q, am, lo, hi, xs, soft = build_qp(cfg, w, f_mat, h_mat, e_vec, xa0, ref, u_prev)
+    p, q, am, lo, hi, xs, soft = qp_data(cfg, w, params, x0, u_prev, fx_hat, ref)
     maxiter = None if active is None else jnp.where(active, cfg.qp.maxiter, 0)
     res, soft_active = solve(cfg, p, q, am, lo, hi, xs, soft, warm, maxiter)
     u = jnp.where(res.status == qp.SOLVED, u_prev + res.z[:NU], u_prev)
@@ -254,7 +286,11 @@ def step(cfg: MPCConfig, w: MPCWeights, params: VehicleParams, x0, u_prev, fx_ha
 
 
 def shift(cfg: MPCConfig, res):
-    """Warm start for the next step: moves shifted by one, last move repeated as zero."""
+    """Warm start for the next step: moves shifted by one, last move repeated as zero
+    (with a prediction step longer than the control period the next QP is only one
+    control period later: its plan is the same moves less the applied first one)."""
+    if cfg.dt_pred > cfg.dt + 1e-12:
+        return res._replace(z=res.z.at[:NU].set(0.0))
     moves = res.z.reshape(cfg.n_ctrl, NU)
     moves = jnp.concatenate([moves[1:], jnp.zeros((1, NU), moves.dtype)], 0).reshape(-1)
     return res._replace(z=moves)

@@ -24,8 +24,10 @@ in this module. Two methods:
 The last ADMM point is polished (OSQP's polishing, repeated as a primal-dual
 active-set method): the active set is guessed, the equality-constrained problem solved,
 and the result kept only if it passes the KKT checks, which also certifies it when ADMM
-itself has not met ``tol``. The tests hold the first move within 1e-3 deg of OSQP solved
-to 1e-10 (docs/performance.md).
+itself has not met ``tol``. Its linear solves are correction steps, so it certifies
+float32 solutions as well as float64 ones (``_polish``; ``solve_info`` says which
+problems it certified). The tests hold the first move within 1e-3 deg of OSQP solved
+to 1e-10, in float32 too (docs/performance.md, tests/test_qp_float32.py).
 
 ``solve_implicit`` is ``solve`` with a gradient: the solution is differentiated
 implicitly through its KKT conditions (``jaxopt.implicit_diff.custom_root``), not
@@ -261,13 +263,23 @@ def _admm(Pw, qw, rows, x0, y0, tol, maxiter, check_every, rho0, phases, sigma=1
     return x, z, y, done, it
 
 
-def _polish(Pw, qw, rows, x, z, y, tol, rounds=2, rho_p=1e4, delta=1e-7, n_refine=4):
+def _polish(Pw, qw, rows, x, z, y, tol, rounds=2, rho_p=1e3, delta=1e-7, n_refine=4):
     """Active-set refinement of a converged ADMM iterate (OSQP's polishing, repeated as
     a primal-dual active-set method). Each round guesses the active set from (x, y) (a
     hard row is active where y + (A x - b) points outside, a soft row is penalised
     where its value lies outside), solves that equality-constrained problem by a few
     augmented-Lagrangian steps, and takes the result as the next guess. The final point
-    is accepted only if it is primal and dual consistent. Returns (x, y, accepted)."""
+    is accepted only if it is primal and dual consistent and the steps have converged.
+    Returns (x, y, accepted).
+
+    Written for float32 (the closed loop's dtype): each step corrects x by K^-1 times
+    the gradient of the true Lagrangian (iterative refinement), so that the rounding of
+    the explicit inverse K^-1 (K = P + soft penalties + rho_p A_act' A_act, condition
+    about 1e6 with an active soft row) slows the steps but does not move their fixed
+    point; rho_p = 1e3 keeps K^-1 accurate enough in float32 for the steps to contract
+    fast (with 1e4 an accepted first move of a tuned-weight QP was 4e-2 deg off). Solving
+    K x = rhs directly instead (as before) failed the checks for 43 of 148 constrained
+    loop QPs in float32 and accepted first moves up to 3.6e-3 deg off (bench/mpc.py)."""
     m = rows.l.shape[0]
     n = qw.shape[0]
     eye = jnp.eye(n, dtype=qw.dtype)
@@ -282,21 +294,32 @@ def _polish(Pw, qw, rows, x, z, y, tol, rounds=2, rho_p=1e4, delta=1e-7, n_refin
         lower = (yh + (ax - lo_f) < 0) & ~upper
         act = (lower | upper).astype(qw.dtype)
         b = jnp.where(lower, lo_f, jnp.where(upper, hi_f, 0.0))
-        p2, q2 = Pw, qw
+        p2 = Pw
         if sw is not None:
             out_lo, out_hi = sx < sw.ls, sx > sw.us
             o = (out_lo | out_hi).astype(qw.dtype)
             bo = jnp.where(out_lo, sw.ls, jnp.where(out_hi, sw.us, 0.0))
             sg = jnp.where(out_lo, -1.0, 1.0)
             p2 = Pw + sw.S.T @ ((o * sw.w2)[:, None] * sw.S)
-            q2 = qw + sw.S.T @ (o * (sg * sw.w1 - sw.w2 * bo))
         kinv = spd_inverse(p2 + delta * eye + rho_p * A.T @ (act[:, None] * A))
         yh = yh * act
         for _ in range(n_refine):
-            xp = kinv @ (delta * xp - q2 - A.T @ yh + rho_p * A.T @ (act * b))
+            # augmented-Lagrangian step in correction form: x -= K^-1 grad, with the
+            # gradient of the true Lagrangian (soft rows' penalty slope from their own
+            # violation, not expanded), so the fixed point is the exact KKT point of
+            # the active set whatever K^-1's rounding: only the rate depends on it
+            grad = Pw @ xp + qw + A.T @ yh + rho_p * A.T @ (act * (A @ xp - b))
+            if sw is not None:
+                grad = grad + sw.S.T @ (o * (sg * sw.w1 + sw.w2 * (sw.S @ xp - bo)))
+            dx = kinv @ grad
+            xp = xp - dx
             yh = yh + rho_p * act * (A @ xp - b)
         ax = A @ xp
-        ok = jnp.all(act * jnp.abs(ax - b) <= tol)
+        # the last correction is small: the refinement has converged (a gradient test
+        # would not do in float32: a soft row's penalty slope w2 (S x - bo) carries the
+        # rounding of S x times w2, but K^-1 scales that back down)
+        ok = jnp.max(jnp.abs(dx)) <= tol
+        ok &= jnp.all(act * jnp.abs(ax - b) <= tol)
         ok &= jnp.all((ax >= rows.l - tol) & (ax <= rows.u + tol))
         ok &= jnp.all(jnp.where(lower, yh <= tol, True) & jnp.where(upper, yh >= -tol, True))
         y_new = yh
@@ -352,6 +375,17 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, settings=QPSettings
     Returns:
       QPResult.
     """
+    return solve_info(P, q, A, l, u, x_scale, warm, soft, settings, maxiter)[0]
+
+
+def solve_info(P, q, A, l, u, x_scale=None, warm=None, soft=None, settings=QPSettings(),
+               maxiter=None):
+    """``solve``, and whether its result is a polished point: (QPResult, polished).
+
+    ``polished`` (bool) says the last stage's polishing passed its KKT checks (the
+    result is then that point, not the ADMM iterate); False for a problem the
+    unconstrained minimiser solves, and for method "boxosqp". For diagnostics (the
+    share of polished problems, bench/mpc.py and the tests)."""
     st = settings
     maxiter = st.maxiter if maxiter is None else maxiter
     if soft is not None and st.method != "admm":
@@ -360,18 +394,18 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, settings=QPSettings
     rho, rho_soft = st.rho, st.rho_soft
     if st.method == "admm":
         def stage(rows, w0, y0, exact, rho_):
-            w, dual, done, iters = _stage(pr.Pw, pr.qw, rows, w0, y0, st.tol, maxiter,
-                                          st.check_every, rho_, st.phases, st.polish,
-                                          st.polish_rounds)
-            return _or_exact(pr, exact, w, dual, done, iters)
+            w, dual, done, iters, good = _stage(pr.Pw, pr.qw, rows, w0, y0, st.tol, maxiter,
+                                                st.check_every, rho_, st.phases, st.polish,
+                                                st.polish_rounds)
+            return _or_exact(pr, exact, w, dual, done, iters) + (good & ~exact,)
 
         # hard rows first (their matrix may be shared by a batch); then, where there are
         # soft rows, all rows warm-started from that solution: a problem whose soft rows
         # hold there starts at its fixed point and does no iterations
-        w, dual, done, iters = stage(pr.rows_h, pr.w0, pr.y0, pr.ok_h, rho)
+        w, dual, done, iters, polished = stage(pr.rows_h, pr.w0, pr.y0, pr.ok_h, rho)
         if pr.sw is not None:
-            w, dual, done, it2 = stage(pr.rows, w, _soft_dual(pr, dual), pr.ok,
-                                       rho if rho_soft is None else rho_soft)
+            w, dual, done, it2, polished = stage(pr.rows, w, _soft_dual(pr, dual), pr.ok,
+                                                 rho if rho_soft is None else rho_soft)
             iters = iters + it2
         status = jnp.where(done, SOLVED, MAX_ITER)
     else:
@@ -384,7 +418,8 @@ def solve(P, q, A, l, u, x_scale=None, warm=None, soft=None, settings=QPSettings
             return pr.w_unc, jnp.zeros_like(lw), jnp.asarray(SOLVED), jnp.asarray(0)
 
         w, dual, status, iters = jax.lax.cond(pr.ok, exact, run, None)
-    return _result(pr, w, dual, status, iters)
+        polished = jnp.zeros_like(pr.ok)
+    return _result(pr, w, dual, status, iters), polished
 
 
 class _Prepared(NamedTuple):
@@ -427,16 +462,17 @@ def _prepare(P, q, A, l, u, x_scale, warm, soft, feas_tol):
 
 def _stage(Pw, qw, rows, w0, y0, tol, maxiter, check_every, rho, phases, polish,
            polish_rounds):
-    """ADMM from (w0, y0), then polishing: (w, dual, done, iterations)."""
+    """ADMM from (w0, y0), then polishing: (w, dual, done, iterations, polished)."""
     w, z, dual, done, iters = _admm(Pw, qw, rows, w0, y0, tol, maxiter, check_every, rho,
                                     phases)
+    good = jnp.zeros_like(done)
     if polish:
         wp, yp, good = _polish(Pw, qw, rows, w, z, dual, _POLISH_TOL, rounds=polish_rounds)
         # a polished point that passes the KKT checks is a solution whether or not the
         # ADMM residuals reached tol (ADMM then only supplied the active set)
         w, dual = jnp.where(good, wp, w), jnp.where(good, yp, dual)
         done = done | good
-    return w, dual, done, iters
+    return w, dual, done, iters, good
 
 
 def _or_exact(pr, exact, w, dual, done, iters):
@@ -541,13 +577,13 @@ def solve_batch(P, q, A, l, u, x_scale=None, warm=None, soft=None, settings=QPSe
             pr_i, w0_i, y0_i, mi = r
             return _stage(pr_i.Pw, pr_i.qw, rows_of(pr_i, soft_rows), w0_i, y0_i, tol,
                           jnp.minimum(mi, first_iters), check_every, rho_, phases, polish,
-                          polish_rounds)
+                          polish_rounds)[:4]
 
         def rest(r):
             pr_i, w0_i, y0_i, mi, it0 = r
-            w, dual, done, it = _stage(pr_i.Pw, pr_i.qw, rows_of(pr_i, soft_rows), w0_i, y0_i,
-                                       tol, mi - it0, check_every, rho_, (), polish,
-                                       polish_rounds)
+            w, dual, done, it, _ = _stage(pr_i.Pw, pr_i.qw, rows_of(pr_i, soft_rows), w0_i,
+                                          y0_i, tol, mi - it0, check_every, rho_, (), polish,
+                                          polish_rounds)
             return w, dual, done, it + it0
 
         need = ~exact & (maxiter > 0)  # a problem allowed no iterations gets no work

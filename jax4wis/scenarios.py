@@ -42,13 +42,32 @@ PAPER = {"mu_low": 0.2, "patch_x0_m": 45.0, "patch_x1_m": 85.0, "speed_kmh": 80.
          "obstacle_x_m": 60.0}
 
 
+#: what the planner knows of the friction (``scene_for``): "nominal", that the road is
+#: ``MU_NOMINAL`` everywhere; "oracle", the true friction map (``apf.friction_ahead``).
+#: ``LoopConfig`` with the DYC's ``mu_mode="oracle"`` goes with "oracle".
+PLANNER_MU = ("nominal", "oracle")
+
+
+def scene_for(road: RoadParams, speed, obstacle_x, planner="nominal", dtype=None,
+              mu_base=MU_NOMINAL) -> apf.Scene:
+    """The APF scene of a scenario: obstacle at ``obstacle_x`` [m], planned for ``speed``
+    [m/s], on the friction ``planner`` says (``PLANNER_MU``)."""
+    if planner not in PLANNER_MU:
+        raise ValueError(f"planner: one of {PLANNER_MU}, got {planner!r}")
+    f = jnp.result_type(float) if dtype is None else dtype
+    sc = apf.for_speed(jnp.asarray(speed, f), mu_base, obstacle_x=jnp.asarray(obstacle_x, f),
+                       plan_road=road if planner == "oracle" else None)
+    return jax.tree.map(lambda v: jnp.asarray(v, f), sc)
+
+
 def paper_scenario(speed=units.kmh(PAPER["speed_kmh"]), mu_low=PAPER["mu_low"],
                    patch=(PAPER["patch_x0_m"], PAPER["patch_x1_m"]),
-                   obstacle_x=PAPER["obstacle_x_m"]) -> Scenario:
+                   obstacle_x=PAPER["obstacle_x_m"], planner="nominal") -> Scenario:
     """The paper's scene (``PAPER``; mu ``MU_NOMINAL`` -> ``mu_low`` -> ``MU_NOMINAL``),
-    with ``speed`` [m/s], patch (x0, x1) [m] and obstacle centre [m] as arguments."""
-    return Scenario(road=RoadParams.patch(MU_NOMINAL, mu_low, *patch),
-                    scene=apf.Scene(obstacle_x=jnp.asarray(obstacle_x, jnp.result_type(float))),
+    with ``speed`` [m/s], patch (x0, x1) [m], obstacle centre [m] and the planner's
+    friction (``PLANNER_MU``) as arguments."""
+    road = RoadParams.patch(MU_NOMINAL, mu_low, *patch)
+    return Scenario(road=road, scene=scene_for(road, speed, obstacle_x, planner),
                     speed=jnp.asarray(speed, jnp.result_type(float)))
 
 
@@ -62,6 +81,10 @@ class Ranges:
       speed_kmh: [km/h] initial and target speed.
       obstacle_x: [m] X of the obstacle's centre (in the lane).
       mu_base: [-] friction outside the patch (not drawn).
+      split_share: [-] the share of scenes whose patch is split-mu: it covers only the
+        left (Y > 0) or only the right (Y < 0) half of the road from the ego lane's
+        centre line, so the car's left and right wheels see different friction (drawn
+        after the rest, only when > 0, so scenes of ranges without it are unchanged).
     """
 
     mu_low: tuple = (0.1, 0.85)
@@ -70,6 +93,7 @@ class Ranges:
     speed_kmh: tuple = (60.0, 100.0)
     obstacle_x: tuple = (50.0, 80.0)
     mu_base: float = MU_NOMINAL
+    split_share: float = 0.0
 
     def __post_init__(self):
         for f in ("mu_low", "patch_start", "patch_length", "speed_kmh", "obstacle_x"):
@@ -81,6 +105,8 @@ class Ranges:
             raise ValueError("mu_low and mu_base: frictions in (0, 1.5]")
         if not (self.patch_length[0] > 0 and self.speed_kmh[0] > 0):
             raise ValueError("patch_length and speed_kmh: must be > 0")
+        if not 0.0 <= self.split_share <= 1.0:
+            raise ValueError(f"split_share: a share in [0, 1], got {self.split_share!r}")
 
     def to_json(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v
@@ -89,7 +115,10 @@ class Ranges:
 
 #: the ranges each command draws from (stated here so they can be compared at a glance)
 SIMULATE = Ranges()
-SWEEP = Ranges(mu_low=(0.1, 0.5), patch_start=(30.0, 70.0))
+#: the sweep: speeds 40-120 km/h, obstacles 30-100 m, patches from the start to past
+#: the farthest obstacle (before, over and after it), a quarter of them split-mu
+SWEEP = Ranges(mu_low=(0.1, 0.85), patch_start=(0.0, 120.0), patch_length=(20.0, 60.0),
+               speed_kmh=(40.0, 120.0), obstacle_x=(30.0, 100.0), split_share=0.25)
 TUNE_CONTROLLER = Ranges(mu_low=(0.15, 0.6), patch_start=(15.0, 35.0),
                          patch_length=(20.0, 50.0), speed_kmh=(60.0, 90.0),
                          obstacle_x=(35.0, 50.0))
@@ -110,17 +139,27 @@ def sample(ranges: Ranges, n: int, seed: int, stream: int) -> list[dict]:
                     "speed_kmh": float(rng.uniform(*ranges.speed_kmh)),
                     "obstacle_x_m": float(rng.uniform(*ranges.obstacle_x)),
                     "noise_seed": int(rng.integers(0, 2**31 - 1))})
+        if ranges.split_share > 0:
+            split, left = rng.uniform() < ranges.split_share, rng.uniform() < 0.5
+            if split:
+                out[-1].update({"patch_y0_m": 0.0, "patch_y1_m": 1e6} if left
+                               else {"patch_y0_m": -1e6, "patch_y1_m": 0.0})
     return out
 
 
-def from_spec(sp: dict, noise_gain=0.0, dtype=None, mu_base=MU_NOMINAL) -> Scenario:
+def from_spec(sp: dict, noise_gain=0.0, dtype=None, mu_base=MU_NOMINAL,
+              planner="nominal") -> Scenario:
     """The Scenario of one spec (a ``sample`` entry, ``PAPER``, or one a user wrote;
-    ``noise_seed`` defaults to 0)."""
+    ``noise_seed`` defaults to 0, the patch to the full road width unless ``patch_y0_m``
+    / ``patch_y1_m`` say otherwise); ``planner``: the friction the APF reference
+    assumes (``PLANNER_MU``)."""
     f = jnp.result_type(float) if dtype is None else dtype
+    road = RoadParams.patch(mu_base, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"],
+                            sp.get("patch_y0_m", -1e6), sp.get("patch_y1_m", 1e6))
+    speed = units.kmh(sp["speed_kmh"])
     return Scenario(
-        road=RoadParams.patch(mu_base, sp["mu_low"], sp["patch_x0_m"], sp["patch_x1_m"]),
-        scene=apf.Scene(obstacle_x=jnp.asarray(sp["obstacle_x_m"], f)),
-        speed=jnp.asarray(units.kmh(sp["speed_kmh"]), f),
+        road=road, scene=scene_for(road, speed, sp["obstacle_x_m"], planner, f, mu_base),
+        speed=jnp.asarray(speed, f),
         noise_seed=jnp.asarray(sp.get("noise_seed", 0), jnp.int32),
         noise_gain=jnp.asarray(noise_gain, f))
 
@@ -130,6 +169,6 @@ def stack(scens) -> Scenario:
     return jax.tree.map(lambda *v: jnp.stack(v), *scens)
 
 
-def batch(specs, noise_gain=0.0, dtype=None) -> Scenario:
+def batch(specs, noise_gain=0.0, dtype=None, planner="nominal") -> Scenario:
     """A stacked Scenario batch of specs."""
-    return stack([from_spec(sp, noise_gain, dtype) for sp in specs])
+    return stack([from_spec(sp, noise_gain, dtype, planner=planner) for sp in specs])

@@ -1,29 +1,33 @@
-"""APF reference path (eq. 2-12)."""
+"""APF reference path (eq. 2-12) with the planner's lateral-acceleration bound."""
 
 import jax
 import numpy as np
+import pytest
 
-from jax4wis import apf, units
+from jax4wis import apf, metrics, units
 
 SCENE = apf.Scene()
 V80 = units.kmh(80.0)
+#: [m] lateral offset beside the obstacle that clears it by 0.3 m: both half widths + 0.3
+PASS_OFFSET = 0.5 * (metrics.CAR_WIDTH + 1.8) + 0.3
 
 
-def _path():
-    phi, y, x = apf.global_path(SCENE, 0.0, 0.0, V80, 10.0)
-    return np.asarray(phi), np.asarray(y), np.asarray(x)
+def _path(scene=SCENE, v=V80, seconds=10.0):
+    phi, y, x = apf.global_path(scene, 0.0, 0.0, v, seconds)
+    return np.asarray(phi, np.float64), np.asarray(y, np.float64), np.asarray(x, np.float64)
 
 
 def test_path_clears_the_obstacle_and_returns_to_the_lane():
     phi, y, x = _path()
-    at_obstacle = np.interp(float(SCENE.obstacle_x), x, y)
-    car_width = 1.8  # [m] D-class sedan
-    # beside the obstacle the reference leaves room for both half-widths
-    assert at_obstacle - float(SCENE.obstacle_y) > 0.5 * (float(SCENE.obstacle_width) + car_width)
-    assert 1.5 < y.max() < 2.5                      # about the paper's 1.8 m peak offset
-    assert np.all(y > float(SCENE.edge_right)) and np.all(y < float(SCENE.edge_left))
+    # beside the obstacle box (car and obstacle overlap in X) the reference is at least
+    # both half widths plus 0.3 m to the side
+    beside = np.abs(x - float(SCENE.obstacle_x)) <= 0.5 * (metrics.CAR_LENGTH + 4.5)
+    assert np.min(y[beside]) > PASS_OFFSET
+    assert 2.0 < y.max() < 3.0                      # the paper's peak offset is 1.8 m
+    half = float(SCENE.car_half_width)
+    assert np.all(y - half > float(SCENE.edge_right)) and np.all(y + half < float(SCENE.edge_left))
     back = np.interp(float(SCENE.obstacle_x) + 60.0, x, y)
-    assert abs(back) < 0.2                           # back in the lane
+    assert abs(back) < 0.3                           # back in the lane
     assert x[-1] > 200.0                             # it keeps moving forward at ~80 km/h
 
 
@@ -41,6 +45,63 @@ def test_force_is_minus_the_gradient_and_heading_follows_it():
 def test_local_path_is_the_global_path_from_the_same_point():
     phi_g, y_g, x_g = _path()
     k = 300
-    phi_l, y_l, _ = apf.local_path(SCENE, x_g[k], y_g[k], V80, 16, 0.01)
+    phi_l, y_l, _ = apf.local_path(SCENE, x_g[k], y_g[k], V80, 16, 0.01, phi_g[k])
     np.testing.assert_allclose(np.asarray(y_l), y_g[k + 1:k + 17], atol=1e-4)
     np.testing.assert_allclose(np.asarray(phi_l), phi_g[k + 1:k + 17], atol=1e-5)
+
+
+def test_turn_is_the_field_heading_within_the_rate_bound():
+    """One planner step: toward the field's heading, by at most a_lat_max / v dt."""
+    x, y, dt = 40.0, 0.3, 0.01
+    target = float(apf.heading(SCENE, x, y, V80))
+    lim = float(SCENE.a_lat_max) / V80 * dt
+    for phi in (target - 0.2, target - 0.5 * lim, target + 0.3):
+        new = float(apf.turn(SCENE, phi, x, y, V80, dt))
+        want = phi + np.clip(target - phi, -lim, lim)
+        np.testing.assert_allclose(new, want, rtol=1e-6, atol=1e-9)
+
+
+# (speed [km/h], obstacle [m]) at near and far obstacles over 40-120 km/h
+GRID = [(40, 30), (40, 100), (80, 30), (80, 60), (80, 100), (120, 35), (120, 100)]
+
+
+@pytest.mark.parametrize("kmh,obstacle", GRID)
+def test_reference_at_speeds_and_distances(kmh, obstacle):
+    """The reference planned for the scene's speed runs forward, clears the obstacle box
+    by 0.3 m beyond both half widths, stays on the road, and asks at most the planner's
+    lateral acceleration (0.8 of the nominal friction) at every speed and distance."""
+    v = units.kmh(kmh)
+    scene = apf.for_speed(v, 0.85, obstacle_x=float(obstacle))
+    phi, y, x = _path(scene, v, (obstacle + 80.0) / v)
+    assert np.all(np.abs(phi) < np.deg2rad(30.0)) and np.all(np.diff(x) > 0)
+    beside = np.abs(x - obstacle) <= 0.5 * (metrics.CAR_LENGTH + 4.5)
+    assert np.min(y[beside]) > PASS_OFFSET, np.min(y[beside])
+    half = float(scene.car_half_width)
+    assert np.all(y + half < float(scene.edge_left)) and np.all(y - half > float(scene.edge_right))
+    # lateral acceleration of the path: v dphi/dt, from the car's heading 0 at the start
+    ay = v * np.diff(np.concatenate([[0.0], phi])) / 0.01
+    assert np.max(np.abs(ay)) <= 0.8 * 0.85 * 9.81 * (1 + 1e-4)
+    np.testing.assert_allclose(float(scene.v_desired), 1.125 * v, rtol=1e-6)
+
+
+def test_reference_at_120_kmh_and_30_m_is_the_stated_exception():
+    """At 120 km/h with the obstacle 30 m ahead, 0.8 of the friction clears the box but
+    not by the 0.3 m margin (docs/design.md section 5): the passing offset needs about
+    0.9 of it there (a point mass at full friction needs 0.88, ``feasibility``)."""
+    v = units.kmh(120.0)
+    scene = apf.for_speed(v, 0.85, obstacle_x=30.0)
+    _, y, x = _path(scene, v, 110.0 / v)
+    beside = np.abs(x - 30.0) <= 0.5 * (metrics.CAR_LENGTH + 4.5)
+    assert 0.5 * (metrics.CAR_WIDTH + 1.8) < np.min(y[beside]) < PASS_OFFSET
+
+
+def test_low_friction_reference_is_gentler_and_still_clears():
+    v = V80
+    dry = apf.for_speed(v, 0.85, obstacle_x=80.0)
+    wet = apf.for_speed(v, 0.2, obstacle_x=80.0)
+    phi_d, y_d, x_d = _path(dry, v, 8.0)
+    phi_w, y_w, x_w = _path(wet, v, 8.0)
+    ay = lambda phi: np.max(np.abs(v * np.diff(np.concatenate([[0.0], phi])) / 0.01))  # noqa: E731
+    assert ay(phi_w) <= 0.8 * 0.2 * 9.81 * (1 + 1e-4) < ay(phi_d)
+    beside = np.abs(x_w - 80.0) <= 0.5 * (metrics.CAR_LENGTH + 4.5)
+    assert np.min(y_w[beside]) > PASS_OFFSET

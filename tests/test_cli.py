@@ -219,10 +219,11 @@ def test_simulate_defaults_are_reproduces():
 
     a = cli._build_parser().parse_args(["simulate", "--out", "x"])
     weights, cfg = cli.simulate_config(a)
-    assert weights == mpc.TUNED
+    assert weights == reproduce.WEIGHTS == mpc.MPCWeights()
     assert cfg == reproduce.loop_config("4wisd-dyc", "oracle", False)
-    a = cli._build_parser().parse_args(["simulate", "--out", "x", "--weights", "paper",
+    assert cfg.mpc.dt_pred == 0.05
+    a = cli._build_parser().parse_args(["simulate", "--out", "x", "--weights", "tuned",
                                         "--mu-mode", "nominal", "--keep-running-off-road"])
     weights, cfg = cli.simulate_config(a)
-    assert weights == mpc.MPCWeights() and cfg.dyc.mu_mode == "nominal"
-    assert not cfg.stop_off_road
+    assert weights == mpc.TUNED and cfg.dyc.mu_mode == "nominal"
+    assert cfg.mpc.dt_pred == cfg.mpc.dt and not cfg.stop_off_road

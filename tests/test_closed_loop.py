@@ -81,25 +81,47 @@ def test_bad_loop_config():
 
 def test_paper_scenario_4wisd_dyc_clears_the_obstacle_and_stays_on_the_road():
     """The paper's scene (80 km/h, obstacle at 60 m, mu 0.85 with a 0.2 patch over the
-    avoidance, and the dry road), 10 s, 4wisd-dyc with oracle forces and the oracle
-    friction bound. With the tuned weights: the paper's (the defaults) leave the road,
-    shown in docs/figures/mpc-weights.png. Margins measured here: 6 cm (dry) and 11 cm
-    (0.2) of box clearance; the APF reference itself leaves about 9 cm at its peak."""
+    avoidance, and the dry road), 10 s, 4wisd-dyc with oracle forces, the oracle friction
+    bound and planner (as reproduce runs it), the paper's weights at the default 0.05 s
+    prediction step: no collision, on the road, no toe left at the end."""
     from jax4wis.dyc import DYCConfig
 
     cfg = closed_loop.LoopConfig(controller="4wisd-dyc", estimator="oracle",
                                  dyc=DYCConfig(mu_mode="oracle"))
     mus = (0.85, 0.2)
-    scen = jax.tree.map(lambda *v: jnp.stack(v),
-                        *[scenarios.paper_scenario(mu_low=m) for m in mus])
+    scens = [scenarios.paper_scenario(mu_low=m, planner="oracle") for m in mus]
     n = 1000
-    logs = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(P, mpc.TUNED, sc, n, cfg)[1]))(scen)
-    one = scenarios.paper_scenario()
+    logs = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(P, mpc.MPCWeights(), sc, n, cfg)[1]))(
+        scenarios.stack(scens))
     for i, mu in enumerate(mus):
         g = jax.tree.map(lambda v, i=i: np.asarray(v)[i], logs)
-        m = metrics.compute(g, one.scene, float(one.speed), P, 0.01, 10.0)
+        m = metrics.compute(g, scens[i].scene, float(scens[i].speed), P, 0.01, 10.0)
         assert not m["collision"], (mu, m["min_obstacle_clearance_m"])
         assert not m["left_road"], mu
         assert m["max_departure_m"] < 0.5, (mu, m["max_departure_m"])
         assert m["qp_not_converged_steps"] <= n // 100, (mu, m["qp_not_converged_steps"])
         assert g.x[-1] > 200.0  # it kept going at about 80 km/h
+        d = np.rad2deg(g.delta[-1])
+        assert abs(d[0] - d[1]) < 0.5 and abs(d[2] - d[3]) < 0.5, d
+
+
+@pytest.mark.parametrize("controller", closed_loop.CONTROLLERS)
+def test_no_toe_drift_on_a_straight_road(controller):
+    """3 s of straight driving at 80 km/h: each axle's toe (left minus right steer) stays
+    under 0.5 deg with the paper's weights and with the tuned ones. The control model
+    cannot see a symmetric toe, so without the toe term the tuned weights let it drift
+    (the last row, which must drift for the test to mean anything)."""
+    from jax4wis.dyc import DYCConfig
+
+    scen = scenarios.Scenario(road=RoadParams.uniform(0.85),
+                              scene=apf.for_speed(units.kmh(80.0), obstacle_x=1e4),
+                              speed=jnp.asarray(units.kmh(80.0)))
+    cfg = closed_loop.LoopConfig(controller=controller, dyc=DYCConfig(mu_mode="oracle"))
+    ws = [mpc.MPCWeights(), mpc.TUNED, mpc.TUNED.replace(toe=0.0)]
+    wb = jax.tree.map(lambda *v: jnp.stack([jnp.asarray(x, jnp.float32) for x in v]), *ws)
+    delta = jax.jit(jax.vmap(lambda w: closed_loop.simulate(P, w, scen, 300, cfg)[1].delta))(wb)
+    d = np.rad2deg(np.asarray(delta[:, -1], np.float64))
+    toe = np.abs(np.stack([d[:, 0] - d[:, 1], d[:, 2] - d[:, 3]], 1))
+    assert np.all(toe[:2] < 0.5), toe
+    if controller == "fws":   # the front toe drifts without the term (3.1 deg measured)
+        assert toe[2, 0] > 0.5, toe

@@ -14,7 +14,7 @@ from jax4wis.apps import tune_controller
 from jax4wis.params import VehicleParams
 
 P = VehicleParams()
-CFG = mpc.MPCConfig()
+CFG = mpc.MPCConfig(dt_pred=0.01)  # prediction step = control period (the tuned weights' setting)
 
 
 def _mpc_first_moves(wv, x0, u0, fx, ref, implicit):

@@ -1,5 +1,6 @@
 """LTV-MPC pieces: linearisation, condensation, and the QP against OSQP (C)."""
 
+import dataclasses
 import functools
 
 import jax
@@ -13,7 +14,7 @@ from jax4wis import apf, mpc, qp, units
 from jax4wis.params import VehicleParams
 
 P = VehicleParams()
-CFG = mpc.MPCConfig()
+CFG = mpc.MPCConfig(dt_pred=0.01)  # prediction step = control period (the tuned weights' setting)
 FIRST_MOVE_TOL_DEG = 1e-3  # the issue's accuracy target for the first move
 
 
@@ -240,7 +241,7 @@ def test_solve_batch_compacted_matches_osqp():
         tol = 1e-3 * units.deg(1.0)
         assert np.all(az >= np.asarray(lo_i) - tol) and np.all(az <= np.asarray(hi_i) + tol)
 
-    cfg = mpc.MPCConfig(y_max=0.5)
+    cfg = dataclasses.replace(CFG, y_max=0.5)
     sq = [_mpc_qp_full(s, mpc.TUNED, cfg) for s in range(12)]  # tight |Y| bound: soft rows bind
     pm, q, am, lo, hi, xs = [jnp.stack([v[k] for v in sq]) for k in range(6)]
     soft = jax.tree.map(lambda *v: jnp.stack(v), *[v[6] for v in sq])

@@ -32,7 +32,8 @@ def test_tiny_reproduce_writes_everything(tiny):
     res = json.loads((tiny / "results.json").read_text())
     assert set(res["paper_scene"]) == {"4wisd-dyc/oracle", "4wisd-dyc/lstm"}
     assert set(res["noise_cases"]["lstm"]) == {"case1", "case2"}
-    assert res["sweep"]["lstm"]["summary"]["runs"] == 2
+    assert res["sweep"]["4wisd-dyc/lstm"]["summary"]["runs"] == 2
+    assert {"feasible", "mu_ahead"} <= set(res["sweep"]["4wisd-dyc/lstm"]["runs"][0]["feasibility"])
     assert "Table III" in (tiny / "report.md").read_text()
 
 

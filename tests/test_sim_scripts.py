@@ -17,15 +17,16 @@ def _load(name):
 
 
 def test_mpc_weights_writes_figure_and_metrics(tmp_path):
-    _load("mpc_weights").main(["--out", str(tmp_path), "--seconds", "0.3", "--mu-low", "0.85"])
+    _load("mpc_weights").main(["--out", str(tmp_path), "--seconds", "0.3", "--mu-low", "0.85",
+                               "--scenes", "1"])
     assert (tmp_path / "mpc-weights.png").stat().st_size > 0
     d = json.loads((tmp_path / "mpc-weights.json").read_text())
-    assert {r["weights"] for r in d["runs"]} == {"paper (Q=1, R=1000)", "tuned (Q=50, R=1)"}
-    assert d["command"].endswith("--mu-low 0.85")
-    assert all(v > 0 for v in d["reference_peak_lateral_acceleration_m_s2"].values())
+    assert {r["setting"] for r in d["runs"]} == {"paper", "paper-0.01", "tuned", "tuned-no-toe"}
+    assert len(d["runs"]) == 8 and d["command"].endswith("--scenes 1")
+    assert d["summary"]["paper"]["random"]["scenes"] == 1
 
 
-@pytest.mark.parametrize("args", [["--seconds", "0"], ["--mu-low", "nan"]])
+@pytest.mark.parametrize("args", [["--seconds", "0"], ["--mu-low", "nan"], ["--scenes", "-1"]])
 def test_mpc_weights_refuses_bad_input(tmp_path, args):
     with pytest.raises(SystemExit) as e:
         _load("mpc_weights").main(["--out", str(tmp_path), *args])

@@ -225,12 +225,17 @@ def _build_parser():
     c.add_argument("--ekf-covariance", choices=("paper", "matched"), default="paper",
                    help="EKF noise covariances: paper (as printed) or matched (R = Table V "
                    "case-1 variances, (100 N)^2 per step on the forces)")
-    c.add_argument("--weights", choices=("paper", "tuned"), default="tuned",
-                   help="MPC weights: tuned (Q=50, R=1; the default, as reproduce's) or paper "
-                   "(Q=1, R=1000, which on our plant move the wheels too little)")
+    c.add_argument("--weights", choices=("paper", "tuned"), default="paper",
+                   help="MPC weights: paper (Q=1, R=1000, plus a toe penalty, with a 0.05 s "
+                   "prediction step; the default, as reproduce's) or tuned (Q=50, R=1 at a "
+                   "0.01 s prediction step, the earlier default: aggressive)")
+
     c.add_argument("--mu-mode", choices=("nominal", "estimated", "oracle"), default="oracle",
-                   help="friction the DYC's yaw-rate bound uses: oracle (the true one under "
-                   "the tires; the default, as reproduce's), nominal (0.85) or estimated")
+                   help="friction the DYC's yaw-rate bound and the APF planner use: oracle "
+                   "(the true one: under the tires for the DYC, the map 1 s ahead for the "
+                   "planner; the default, as reproduce's), nominal (0.85) or estimated (DYC "
+                   "only; the planner then assumes 0.85). The reference asks at most 0.8 of "
+                   "that friction as lateral acceleration")
     c.add_argument("--keep-running-off-road", action="store_true",
                    help="go on simulating a car that has left the road (by default, as in "
                    "reproduce, a run is frozen there: its outcome is decided)")
@@ -579,14 +584,16 @@ def _load_lstm(path):
 
 def simulate_config(a):
     """(MPC weights, LoopConfig) of ``simulate``'s arguments: with the default flags,
-    those of every ``reproduce`` run (``apps.reproduce.loop_config``, ``mpc.TUNED``)."""
+    those of every ``reproduce`` run (``apps.reproduce.loop_config``, ``reproduce.WEIGHTS``)."""
     import dataclasses
 
     from jax4wis import ekf, mpc
     from jax4wis.apps import reproduce
 
-    weights = mpc.MPCWeights() if a.weights == "paper" else mpc.TUNED
+    weights = reproduce.WEIGHTS if a.weights == "paper" else mpc.TUNED
     cfg = reproduce.loop_config(a.controller, a.estimator, False)
+    if a.weights == "tuned":
+        cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, dt_pred=cfg.mpc.dt))
     cfg = dataclasses.replace(
         cfg, noise_case=a.noise_case, stop_off_road=not a.keep_running_off_road,
         dyc=dataclasses.replace(cfg.dyc, mu_mode=a.mu_mode),
@@ -630,7 +637,8 @@ def _cmd_simulate(a):
                   "noise_seed": a.seed % (2**31 - 1)}]
     else:
         specs = scenarios.sample(scenarios.SIMULATE, a.scenarios, a.seed, SIMULATE_STREAM)
-    scen = scenarios.batch(specs, noise_gain=1.0, dtype=jnp.float32)
+    planner = "oracle" if a.mu_mode == "oracle" else "nominal"
+    scen = scenarios.batch(specs, noise_gain=1.0, dtype=jnp.float32, planner=planner)
     with rundir.atomic_folder(a.out, a.overwrite, inputs, command="simulate") as tmp:
         run = jax.jit(jax.vmap(
             lambda sc: closed_loop.simulate(params, weights, sc, n, cfg, lstm_est)[1]))
@@ -650,7 +658,7 @@ def _cmd_simulate(a):
             rows.append({"scenario": sp, "metrics": m})
         config = {"controller": a.controller, "estimator": a.estimator, "weights": a.weights,
                   "mpc_weights": {k: float(v) for k, v in vars(weights).items()},
-                  "mu_mode": a.mu_mode, "seconds": a.seconds, "seed": a.seed,
+                  "mu_mode": a.mu_mode, "planner_mu": planner, "seconds": a.seconds, "seed": a.seed,
                   "noise_case": a.noise_case, "ekf_covariance": a.ekf_covariance,
                   "lstm": lstm_path,
                   "ranges": None if a.scenarios is None else scenarios.SIMULATE.to_json(),

@@ -183,7 +183,7 @@ def reproduce_figures(traj, res, out_dir):
     from jax4wis import metrics, scenarios
 
     plt = _plt()
-    scen = scenarios.paper_scenario()
+    scen = scenarios.paper_scenario(planner=res.get("config", {}).get("planner", "nominal"))
     x_ref, y_ref = metrics.reference_path(scen.scene, float(scen.speed), 12.0)
     gs = {k: _g(v) for k, v in traj.items()}
     for est, name in (("ekf", "fig08_ekf_forces.png"), ("lstm", "fig09_lstm_forces.png")):
@@ -267,7 +267,7 @@ def reproduce_figures(traj, res, out_dir):
                 p = np.array(pts)
                 ax.scatter(p[:, 0], p[:, 1], s=10, label=est, alpha=0.7)
         ax.set(xlabel="low-mu value", ylabel="max departure [m]", yscale="log",
-               title="sweep: 4WISD-DYC departure by estimator")
+               title="sweep: departure by controller / estimator")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         _save(plt, fig, out_dir, "sweep_departure.png")

@@ -7,8 +7,11 @@ Steps (each a batched, compiled run):
 2. the paper's scene (docs/design.md section 7: 80 km/h, 10 s, mu 0.85 -> 0.2 -> 0.85, obstacle
    avoided by the APF) for every controller x estimator;
 3. the sensor-noise cases 1 and 2 (Tables V and VI) for the EKF and the LSTM, 4wisd-dyc;
-4. a sweep of random friction scenarios (low-mu 0.1-0.5, patch start and length, speed
-   60-100 km/h, obstacle distance, noise seed) per estimator, 4wisd-dyc.
+4. a sweep of random scenes (``scenarios.SWEEP``: speed 40-120 km/h, obstacle 30-100 m,
+   a low-mu patch 0.1-0.85 before, over or after it, a quarter split-mu, noise seed) per
+   estimator with 4wisd-dyc, and with 4wis and fws for oracle forces; each scene carries
+   a controller-free feasibility label (``feasibility.label``) and rates are reported
+   over the feasible scenes and over all.
 
 For each estimator, steps 2 (4wisd-dyc), 3 and 4 are one batch of one compiled program
 (noise enters through ``Scenario.noise_gain``); the batch is sharded across all JAX
@@ -18,10 +21,12 @@ devices (``jax.sharding``), so the same command uses every GPU of a machine, and
 Settings every run shares, and why: a run stops (its state frozen) once the car is
 beyond a road edge (``LoopConfig.stop_off_road``): its outcome is decided, and a lost car
 would otherwise hold its whole batch in the QP's vmapped loop; so departures of runs
-that left the road are measured up to that moment. Tuned MPC weights (the paper's Q = 1, R = 1000 in SI
-units leave the road even with true forces: ``sim/mpc_weights.py``); the DYC's friction
-bound uses the true mu (``mu_mode="oracle"``), so the estimators differ only in the forces
-and side-slip they supply; the EKF with the printed covariances.
+that left the road are measured up to that moment, and so are the force RMSEs. The
+paper's MPC weights (Q = 1, R = 1000) with a 0.05 s prediction step and the toe term
+(``mpc.MPCConfig``, ``mpc.MPCWeights``); the APF reference planned for the scene's speed
+and its true friction map (``scenarios.scene_for``, ``PLANNER``); the DYC's friction bound uses the true mu
+(``mu_mode="oracle"``), so the estimators differ only in the forces and side-slip they
+supply; the EKF with the printed covariances.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import closed_loop, dyc, metrics, mpc, scenarios, sharding
+from jax4wis import closed_loop, dyc, feasibility, metrics, mpc, scenarios, sharding, units
 from jax4wis.params import WHEELS, VehicleParams
 
 ESTIMATORS = ("none", "ekf", "lstm", "oracle")
@@ -103,8 +108,13 @@ def _f(v):
     return jnp.asarray(v, jnp.float32)
 
 
+#: what the APF planner knows of the friction: the true map, as the DYC's bound does
+#: (``mu_mode="oracle"``), so the estimators differ only in forces and side-slip
+PLANNER = "oracle"
+
+
 def paper_scene(seed=0, noise_gain=1.0):
-    return scenarios.paper_scenario().replace(
+    return scenarios.paper_scenario(planner=PLANNER).replace(
         noise_seed=jnp.asarray(seed, jnp.int32), noise_gain=_f(noise_gain))
 
 
@@ -118,7 +128,7 @@ def sweep_specs(n, seed):
 
 
 def _scenario(sp, noise_gain=0.0):
-    return scenarios.from_spec(sp, noise_gain, jnp.float32)
+    return scenarios.from_spec(sp, noise_gain, jnp.float32, planner=PLANNER)
 
 
 _RUNNERS = {}
@@ -131,6 +141,8 @@ def loop_config(controller, estimator, noisy) -> closed_loop.LoopConfig:
                                   dyc=dyc.DYCConfig(mu_mode="oracle"))
 
 
+#: the MPC weights every run uses (the paper's, ``mpc.MPCWeights()``)
+WEIGHTS = mpc.MPCWeights()
 #: [s] the control period every run uses
 CONTROL_DT = loop_config("4wisd-dyc", "oracle", False).plant.control_dt
 
@@ -143,7 +155,7 @@ def runner(controller, estimator, n_steps, noisy):
     if key not in _RUNNERS:
         params = VehicleParams()
         _RUNNERS[key] = jax.jit(jax.vmap(lambda sc, est: closed_loop.simulate(
-            params, mpc.TUNED, sc, n_steps, cfg, est)[1], in_axes=(0, None)))
+            params, WEIGHTS, sc, n_steps, cfg, est)[1], in_axes=(0, None)))
     return _RUNNERS[key]
 
 
@@ -246,10 +258,16 @@ def _run(out_dir, cfg, progress, log, write):
         for ctrl in cfg.controllers:
             t0 = time.perf_counter()
             if ctrl != "4wisd-dyc":
-                lg = run_batch(ctrl, est, [paper_scene(cfg.seed, 0.0)], n, False, lstm_est)
+                scens = [paper_scene(cfg.seed, 0.0)]
+                if est == "oracle":   # the controllers compared over the sweep
+                    scens += [_scenario(sp) for sp in specs]
+                lg = run_batch(ctrl, est, scens, n, False, lstm_est)
                 g = _take(lg, 0)
-                paper[ctrl, est] = _metrics(g, scenarios.paper_scenario(), cfg.seconds)
+                paper[ctrl, est] = _metrics(g, paper_scene(), cfg.seconds)
                 traj[f"{ctrl}/{est}"] = g
+                if est == "oracle":
+                    sweep[f"{ctrl}/{est}"] = [_metrics(_take(lg, 1 + i), scens[1 + i],
+                                                       cfg.seconds) for i in range(len(specs))]
             else:
                 noisy = est in ("ekf", "lstm")
                 gains = [0.0, 1.0, float(np.sqrt(2.0))] if noisy else [0.0]
@@ -257,18 +275,17 @@ def _run(out_dir, cfg, progress, log, write):
                 scens += [_scenario(sp, 1.0 if noisy else 0.0) for sp in specs]
                 lg = run_batch(ctrl, est, scens, n, noisy, lstm_est)
                 g = _take(lg, 0)
-                paper[ctrl, est] = _metrics(g, scenarios.paper_scenario(), cfg.seconds)
+                paper[ctrl, est] = _metrics(g, paper_scene(), cfg.seconds)
                 traj[f"{ctrl}/{est}"] = g
                 if noisy:
                     noise[est] = {}
                     for case in (1, 2):
                         gc = _take(lg, case)
                         traj[f"{ctrl}/{est}/noise{case}"] = gc
-                        noise[est][case] = _metrics(gc, scenarios.paper_scenario(),
-                                                    cfg.seconds)
+                        noise[est][case] = _metrics(gc, paper_scene(), cfg.seconds)
                 k0 = len(gains)
-                sweep[est] = [_metrics(_take(lg, k0 + i), scens[k0 + i], cfg.seconds)
-                              for i in range(len(specs))]
+                sweep[f"{ctrl}/{est}"] = [_metrics(_take(lg, k0 + i), scens[k0 + i],
+                                                   cfg.seconds) for i in range(len(specs))]
             timings[f"{ctrl}/{est}_s"] = time.perf_counter() - t0
             log(f"  {ctrl:9s} {est:6s} {timings[f'{ctrl}/{est}_s']:6.1f} s")
     results = _results(cfg, paper, noise, sweep, specs, lstm_info)
@@ -291,31 +308,49 @@ def _run(out_dir, cfg, progress, log, write):
     return results
 
 
-def _summary(ms, specs):
+def sweep_labels(specs):
+    """The controller-free feasibility label of every sweep scene (``feasibility``)."""
+    return [feasibility.label(units.kmh(sp["speed_kmh"]), sc.scene, sc.road)
+            for sp, sc in zip(specs, (scenarios.from_spec(s, planner=PLANNER) for s in specs))]
+
+
+def _rates(ms):
+    """Rates and departures of a list of metrics (None: a non-finite run)."""
     ok = [m for m in ms if m is not None]
-    bins = [(0.1, 0.2), (0.2, 0.3), (0.3, 0.4), (0.4, 0.5)]
-    by_mu = []
-    for lo, hi in bins:
-        sel = [m for m, sp in zip(ms, specs) if m is not None and lo <= sp["mu_low"] < hi]
-        by_mu.append({"mu_low_range": [lo, hi], "runs": len(sel),
-                      "collision_rate": float(np.mean([m["collision"] for m in sel])) if sel else None,
-                      "left_road_rate": float(np.mean([m["left_road"] for m in sel])) if sel else None,
-                      "median_max_departure_m": float(np.median([m["max_departure_m"] for m in sel]))
-                      if sel else None})
+    mean = lambda k: float(np.mean([m[k] for m in ok])) if ok else None  # noqa: E731
+    dep = [m["max_departure_m"] for m in ok]
     return {"runs": len(ms), "nonfinite_runs": len(ms) - len(ok),
-            "collision_rate": float(np.mean([m["collision"] for m in ok])) if ok else None,
-            "left_road_rate": float(np.mean([m["left_road"] for m in ok])) if ok else None,
-            "median_max_departure_m": float(np.median([m["max_departure_m"] for m in ok]))
-            if ok else None,
-            "p90_max_departure_m": float(np.percentile([m["max_departure_m"] for m in ok], 90))
-            if ok else None,
-            "by_mu_low": by_mu}
+            "collision_rate": mean("collision"), "left_road_rate": mean("left_road"),
+            "on_road_no_collision_rate": float(np.mean([not (m["collision"] or m["left_road"])
+                                                        for m in ok])) if ok else None,
+            "median_max_departure_m": float(np.median(dep)) if ok else None,
+            "p90_max_departure_m": float(np.percentile(dep, 90)) if ok else None}
+
+
+#: friction bins of the sweep summary
+MU_BINS = ((0.1, 0.25), (0.25, 0.4), (0.4, 0.6), (0.6, 0.85))
+
+
+def _summary(ms, specs, labels):
+    feas = [m for m, lb in zip(ms, labels) if lb["feasible"]]
+    by_mu = []
+    for lo, hi in MU_BINS:
+        sel = [m for m, sp in zip(ms, specs) if lo <= sp["mu_low"] < hi or
+               (hi == MU_BINS[-1][1] and sp["mu_low"] == hi)]
+        by_mu.append({"mu_low_range": [lo, hi], **_rates(sel)})
+    return {**_rates(ms), "feasible": _rates(feas),
+            "feasible_share": float(np.mean([lb["feasible"] for lb in labels]))
+            if labels else None, "by_mu_low": by_mu}
 
 
 def _results(cfg, paper, noise, sweep, specs, lstm_info):
     loop = json.loads(json.dumps(dataclasses.asdict(loop_config("4wisd-dyc", "oracle", False)),
                                  default=str))
-    res = {"config": {**dataclasses.asdict(cfg), "mpc_weights": "tuned (Q 50, R 1)",
+    labels = sweep_labels(specs)
+    mcfg = loop_config("4wisd-dyc", "oracle", False).mpc
+    res = {"config": {**dataclasses.asdict(cfg),
+                      "mpc_weights": {k: float(v) for k, v in vars(WEIGHTS).items()},
+                      "mpc_dt_pred_s": mcfg.dt_pred, "planner": PLANNER,
                       "dyc_mu_mode": "oracle", "ekf_covariance": "paper",
                       "loop": loop, "sweep_ranges": scenarios.SWEEP.to_json(),
                       "sweep_stream": SWEEP_STREAM},
@@ -332,9 +367,10 @@ def _results(cfg, paper, noise, sweep, specs, lstm_info):
                 e["relative_error_fy"] = relative_error(m["rmse_fy_N"], base["rmse_fy_N"])
             entry[f"case{case}"] = e
         res["noise_cases"][est] = entry
-    for est, ms in sweep.items():
-        res["sweep"][est] = {"summary": _summary(ms, specs),
-                             "runs": [{"scenario": sp, "metrics": m} for sp, m in zip(specs, ms)]}
+    for key, ms in sweep.items():
+        res["sweep"][key] = {"summary": _summary(ms, specs, labels),
+                             "runs": [{"scenario": sp, "feasibility": lb, "metrics": m}
+                                      for sp, lb, m in zip(specs, labels, ms)]}
     return res
 
 
@@ -428,15 +464,24 @@ def report(res) -> str:
         except KeyError:
             pass
     # sweep
-    lines += ["", "## Monte Carlo sweep, 4WISD-DYC (low-mu 0.1-0.5, case-1 noise for EKF "
-              "and LSTM)", "", "| estimator | runs | non-finite | collision rate | "
-              "left-road rate | median max departure [m] | 90th percentile [m] |",
-              "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for est, sw in res["sweep"].items():
-        s = sw["summary"]
-        lines.append(f"| {est} | {s['runs']} | {s['nonfinite_runs']} | "
-                     f"{_fmt(s['collision_rate'])} | {_fmt(s['left_road_rate'])} | "
-                     f"{_fmt(s['median_max_departure_m'])} | {_fmt(s['p90_max_departure_m'])} |")
+    lines += ["", "## Monte Carlo sweep (speed 40-120 km/h, obstacle 30-100 m, low-mu patch "
+              "0.1-0.85 before, over or after it, a quarter split-mu; case-1 noise for EKF "
+              "and LSTM)", "",
+              "A scene is feasible when a point mass at the friction limit of the road ahead, "
+              "at constant speed, can reach the passing offset (0.3 m margin) before the "
+              "obstacle without leaving the road (controller-free, jax4wis/feasibility.py). "
+              "Runs stop when the car leaves the road; force RMSEs are over the steps "
+              "before.", "",
+              "| controller / estimator | scenes | feasible | collision (feasible) | "
+              "left road (feasible) | on road, no collision (feasible) | median max "
+              "departure (feasible) [m] | collision (all) | left road (all) |",
+              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for key, sw in res["sweep"].items():
+        s, f = sw["summary"], sw["summary"]["feasible"]
+        lines.append(f"| {key} | {s['runs']} | {f['runs']} | {_fmt(f['collision_rate'])} | "
+                     f"{_fmt(f['left_road_rate'])} | {_fmt(f['on_road_no_collision_rate'])} | "
+                     f"{_fmt(f['median_max_departure_m'])} | {_fmt(s['collision_rate'])} | "
+                     f"{_fmt(s['left_road_rate'])} |")
     lines += ["", "Figures: fig08_ekf_forces.png, fig09_lstm_forces.png, fig10_steer_phase.png, "
               "fig11_torques.png, fig12_paths.png, fig16_noise_relative_error.png, "
               "fig17_noise_paths.png, sweep_departure.png, sweep_rates.png.", ""]

@@ -16,10 +16,16 @@ reference assumes no side-slip, v_y = 0). Default scene: a straight two-lane roa
 obstacle in the ego lane ahead. We read eq. 5's lane field with Y_c at the ego lane's
 centre and A_l < 0 (a valley), which brings the path back to the lane after the
 obstacle; eq. 6's barrier keeps it on the road, and its asymmetry (the right edge is
-nearer) makes the path pass the obstacle on the left. The constants were chosen (by a
-scan over A_o, A_l, sigma_x) so the reference at 80 km/h peaks about 1.8 m left of the
-lane centre (1.9 m; the paper: 1.8 m), with a peak heading of 8.4 deg, and is back in the
-lane 50 m after the obstacle (docs/design.md section 5).
+nearer) makes the path pass the obstacle on the left.
+
+Beyond the paper (docs/design.md section 5): ``for_speed`` scales the velocity field's
+v_d and the obstacle field's sigma_x with the planned speed; the heading turns toward
+the field's within a lateral-acceleration bound and never toward a road edge faster than
+the car could stop before it (``turn``), the bound from an assumed friction or, with
+``Scene.plan_road``, from the friction map ahead (``lateral_bound``). With the default
+constants the reference passes at least 0.3 m beyond the half widths of car and
+obstacle at 40-120 km/h and obstacle distances 30-100 m (one stated exception at
+120 km/h and 30 m) and peaks about 2.5 m left of the lane centre (the paper: 1.8 m).
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from jax4wis import road as road_mod
 
 
 def _f(x):
@@ -94,7 +102,6 @@ LOOK_S = 1.0
 def friction_ahead(road, x, y, vx, look_s=LOOK_S, half_track=0.9):
     """[-] the lowest friction over the next ``look_s`` seconds of road at speed vx from
     (x, y): the mean of the two wheel tracks (y +- half_track), at 9 points ahead."""
-    from jax4wis import road as road_mod
     xs = x + jnp.maximum(vx, 0.1) * look_s * jnp.linspace(0.0, 1.0, 9)
     mu = 0.5 * (road_mod.friction(road, xs, y - half_track)
                 + road_mod.friction(road, xs, y + half_track))

@@ -34,9 +34,10 @@ def test_closed_loop_data_rows_are_the_loops_readings_and_commands(tmp_path):
     np.testing.assert_allclose(sens[1, :, ch.index("yaw_rate")], np.asarray(log.r), atol=1e-6)
     np.testing.assert_allclose(sens[1, :, ch.index("vx")], np.asarray(log.vx), rtol=1e-6)
     # float32 rounding of the batched run against the single one grows over the steps
-    # (4e-6 relative by step 45 on the plant of issue 24); a misaligned row is ~1e-3 rad off
-    np.testing.assert_allclose(inputs[1, :, :4], np.asarray(log.steer_cmd), rtol=1e-5,
-                               atol=1e-7)
+    # (the batch takes the compacting QP path, the single run qp.solve: up to 4e-7 rad
+    # apart, 7e-5 relative); a misaligned row is ~1e-3 rad off
+    np.testing.assert_allclose(inputs[1, :, :4], np.asarray(log.steer_cmd), rtol=1e-4,
+                               atol=1e-6)
     np.testing.assert_allclose(inputs[1, :, 4:], np.asarray(log.torque_cmd), rtol=1e-5,
                                atol=1e-3)
     # the format the LSTM's training reads

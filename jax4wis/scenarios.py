@@ -114,11 +114,12 @@ class Ranges:
 
 
 #: the ranges each command draws from (stated here so they can be compared at a glance)
-SIMULATE = Ranges()
 #: the sweep: speeds 40-120 km/h, obstacles 30-100 m, patches from the start to past
 #: the farthest obstacle (before, over and after it), a quarter of them split-mu
 SWEEP = Ranges(mu_low=(0.1, 0.85), patch_start=(0.0, 120.0), patch_length=(20.0, 60.0),
                speed_kmh=(40.0, 120.0), obstacle_x=(30.0, 100.0), split_share=0.25)
+#: ``simulate --scenarios N`` draws from the sweep's ranges (its defaults are reproduce's)
+SIMULATE = SWEEP
 TUNE_CONTROLLER = Ranges(mu_low=(0.15, 0.6), patch_start=(15.0, 35.0),
                          patch_length=(20.0, 50.0), speed_kmh=(60.0, 90.0),
                          obstacle_x=(35.0, 50.0))

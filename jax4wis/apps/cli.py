@@ -249,8 +249,9 @@ def _build_parser():
     c.add_argument("--obstacle-x", type=_positive("obstacle distance"), default=60.0,
                    help="obstacle centre X [m] (default 60)")
     c.add_argument("--scenarios", type=_count, default=None,
-                   help="run N random scenarios instead (scenarios.SIMULATE: mu_low 0.1-0.85, "
-                   "patch start 20-70 m, length 20-60 m, speed 60-100 km/h, obstacle 50-80 m)")
+                   help="run N random scenarios instead (scenarios.SIMULATE, the ranges of "
+                   "reproduce's sweep: speed 40-120 km/h, obstacle 30-100 m, patch mu 0.1-0.85 "
+                   "starting 0-120 m, 20-60 m long, a quarter split-mu)")
     c.add_argument("--seed", type=_seed, default=0, help="seed of the random scenarios")
     _output_args(c)
 

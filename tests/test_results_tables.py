@@ -1,0 +1,74 @@
+"""The README's and docs/reproduce.md's result numbers equal the committed results file
+(docs/reproduce-results.json, written by ``jax4wis reproduce --pretrained``): a table
+that was not rerun, or was edited by hand, fails here."""
+
+import json
+import pathlib
+import re
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+RES = json.loads((ROOT / "docs" / "reproduce-results.json").read_text())
+WHEELS = ("FL", "FR", "RL", "RR")
+ROWS = {"oracle forces": "4wisd-dyc/oracle", "LSTM (shipped)": "4wisd-dyc/lstm",
+        "EKF (ours)": "4wisd-dyc/ekf"}
+
+
+def _table_rows(text):
+    """{first cell: [cells]} of the markdown table rows in ``text``."""
+    out = {}
+    for line in text.splitlines():
+        if line.startswith("| ") and not line.startswith("| ---"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            out.setdefault(cells[0], cells)
+    return out
+
+
+def _pct(x):
+    return f"{round(100 * x)} %"
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/reproduce.md"])
+def test_paper_scene_table_is_the_results_file(page):
+    rows = _table_rows((ROOT / page).read_text())
+    for label, key in ROWS.items():
+        m = RES["paper_scene"][key]
+        cells = rows[label]
+        assert cells[1] == f"{m['max_departure_m']:.2f}", (page, label, cells)
+        assert cells[2] == ("yes" if m["left_road"] else "no"), (page, label, cells)
+        fy = cells[-1]
+        want = ("0" if key.endswith("oracle")
+                else " / ".join(f"{m['rmse_fy_N'][w]:.0f}" for w in WHEELS))
+        assert fy == want, (page, label, fy, want)
+
+
+def test_readme_sweep_sentence_is_the_results_file():
+    text = " ".join((ROOT / "README.md").read_text().split())
+    f = {k: v["summary"]["feasible"] for k, v in RES["sweep"].items()}
+    n = f["4wisd-dyc/oracle"]["runs"]
+    ok = {k: v["on_road_no_collision_rate"] for k, v in f.items()}
+    assert f"among the {n} a point mass could pass" in text
+    assert f"obstacle in {_pct(ok['4wisd-dyc/oracle'])} of the runs with oracle forces" in text
+    assert f"4wis {_pct(ok['4wis/oracle'])}, fws {_pct(ok['fws/oracle'])}" in text
+    hits = round(f["4wisd-dyc/oracle"]["collision_rate"] * n)
+    assert f"{hits} of {n} hit the obstacle" in text
+    assert f"{_pct(ok['4wisd-dyc/lstm'])} with the shipped LSTM" in text
+    assert f"{_pct(ok['4wisd-dyc/ekf'])} with the EKF" in text
+    med = f["4wisd-dyc/oracle"]["median_max_departure_m"]
+    assert f"median maximum departure {med:.2f} m (oracle)" in text
+
+
+def test_reproduce_md_sweep_table_is_the_results_file():
+    rows = _table_rows((ROOT / "docs" / "reproduce.md").read_text())
+    names = {"4wisd-dyc / oracle": "4wisd-dyc/oracle", "4wis / oracle": "4wis/oracle",
+             "fws / oracle": "fws/oracle", "4wisd-dyc / LSTM (case 1)": "4wisd-dyc/lstm",
+             "4wisd-dyc / EKF (case 1)": "4wisd-dyc/ekf", "4wisd-dyc / none": "4wisd-dyc/none"}
+    for label, key in names.items():
+        s = RES["sweep"][key]["summary"]
+        f = s["feasible"]
+        cells = rows[label]
+        for cell, k in zip(cells[1:4], ("on_road_no_collision_rate", "collision_rate",
+                                        "left_road_rate")):
+            assert re.fullmatch(rf"{f[k]:.3f} \({s[k]:.3f}\)", cell), (label, k, cell)
+        assert cells[4] == f"{f['median_max_departure_m']:.2f}", (label, cells)

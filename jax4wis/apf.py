@@ -123,7 +123,7 @@ def turn(scene: Scene, phi, x, y, vx, dt):
     target = heading(scene, x, y, vx)
     a = lateral_bound(scene, x, y, vx)
     # and never toward a road edge faster than the car could still stop its lateral
-    # motion before its side reaches the edge (v sin phi)^2 <= 2 a_lat_max room
+    # motion before its side reaches the edge: (v sin phi)^2 <= 2 a room
     vxs = jnp.maximum(vx, 0.1)
     room_l = jnp.maximum(scene.edge_left - scene.car_half_width - y, 0.0)
     room_r = jnp.maximum(y - scene.edge_right - scene.car_half_width, 0.0)

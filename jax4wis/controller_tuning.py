@@ -56,7 +56,8 @@ class ControllerParams:
     def default(cls) -> "ControllerParams":
         w = mpc.TUNED
         f = jnp.result_type(float)
-        return cls(mpc.MPCWeights(*(jnp.asarray(getattr(w, k), f) for k in PARAM_NAMES[:3])),
+        return cls(mpc.MPCWeights(*(jnp.asarray(getattr(w, k), f) for k in PARAM_NAMES[:3]),
+                                  toe=jnp.asarray(w.toe, f)),
                    dyc.DYCGains().as_arrays())
 
     def vector(self) -> jax.Array:
@@ -65,7 +66,9 @@ class ControllerParams:
 
     @classmethod
     def from_vector(cls, v) -> "ControllerParams":
-        return cls(mpc.MPCWeights(q_phi=v[0], q_y=v[1], r=v[2]),
+        # the toe weight is not tuned: the start's (``mpc.TUNED``)
+        return cls(mpc.MPCWeights(q_phi=v[0], q_y=v[1], r=v[2],
+                                  toe=jnp.asarray(mpc.TUNED.toe, jnp.asarray(v).dtype)),
                    dyc.DYCGains(eta=v[3], k1=v[4], k2=v[5], phi=v[6], tau_r=v[7]))
 
 

@@ -11,7 +11,8 @@ control rate, so ``training.train`` and ``lstm`` take it unchanged.
 Each scenario draws its scene over ``scenarios.LOOP_DATA`` (low-patch friction 0.1-0.85,
 full width, patch start 20-120 m and length 20-80 m, speed 60-100 km/h, obstacle centre
 40-100 m) and MPC weights Q in 1-50 and R in 1-1000 (log-uniform, between the tuned
-and the paper's), so the data includes
+and the paper's; the toe term at its default), run at the default MPC configuration
+(0.05 s prediction step) with the APF planned for the nominal road, so the data includes
 both smooth and aggressive steering, and runs that lose the car. Controllers cycle over
 ``controllers`` chunk by chunk. Row k is the reading at the start of control step k+1,
 i.e. after step k, with the command of step k in ``inputs`` (``datagen``'s convention).

@@ -196,7 +196,8 @@ def build_qp(cfg: MPCConfig, w: MPCWeights, f_mat, h_mat, e_vec, xa0, ref, u_pre
       P (nz, nz), q (nz,), A (m, nz), l (m,), u (m,), x_scale (nz,), and the soft output
       rows ``qp.Soft``: |free + H_out z| <= y_max for the outputs of steps 2..Np (with
       Euler discretisation phi_1 and Y_1 do not depend on the moves), penalised by
-      w_s d^2 on a violation d, w_s = ``slack_weight`` x mean diag(P). The hard-row
+      w_s d^2 on a violation d, w_s = ``slack_weight`` x mean diag(P) (the toe term
+      included). The hard-row
       matrix A depends only on the configuration, so a batch shares it.
     """
     nu, npred = NU * cfg.n_ctrl, cfg.n_pred

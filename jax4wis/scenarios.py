@@ -2,8 +2,9 @@
 random scenes over a stated ``Ranges`` (docs/design.md section 7).
 
 A scene is a straight two-lane road of friction ``params.MU_NOMINAL`` with one
-full-width low-friction patch, an obstacle in the lane ahead, and the car's initial and
-target speed. Every command that draws random scenes (``simulate --scenarios``,
+low-friction patch (full width, or split-mu: one side of the ego lane's centre line), an
+obstacle in the lane ahead, the car's initial and target speed, and the APF scene
+planned for them (``scene_for``). Every command that draws random scenes (``simulate --scenarios``,
 ``generate --source closed-loop``, reproduce's sweep, ``tune-controller``) states its
 ``Ranges`` as an instance below and saves it in its output's config; random scenes are
 drawn on the host (NumPy, seeded by ``[seed, stream]``) as plain dicts, the form they
@@ -82,9 +83,10 @@ class Ranges:
       obstacle_x: [m] X of the obstacle's centre (in the lane).
       mu_base: [-] friction outside the patch (not drawn).
       split_share: [-] the share of scenes whose patch is split-mu: it covers only the
-        left (Y > 0) or only the right (Y < 0) half of the road from the ego lane's
-        centre line, so the car's left and right wheels see different friction (drawn
-        after the rest, only when > 0, so scenes of ranges without it are unchanged).
+        road left of the ego lane's centre line (Y > 0) or only the road right of it
+        (Y < 0), so while the car is in its lane its left and right wheels see different
+        friction (drawn after the rest, only when > 0, so scenes of ranges without it
+        are unchanged).
     """
 
     mu_low: tuple = (0.1, 0.85)

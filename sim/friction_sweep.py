@@ -1,6 +1,7 @@
 """Friction sweep: the paper's scene with its low-friction patch swept from ice to dry.
 
-One compiled closed loop (4wisd-dyc, oracle tire forces, the tuned MPC weights, the DYC
+One compiled closed loop (4wisd-dyc, oracle tire forces, the default MPC (the paper's
+weights at a 0.05 s prediction step), the APF planned for the nominal road, the DYC
 bounding r_des by the true friction) vmapped over the patch friction; metrics per run;
 a JSON table and a figure of the departure from the APF path against friction, with
 the paths. A starting point: edit the scene, the controller or the metric here.
@@ -26,7 +27,7 @@ from jax4wis.params import VehicleParams
 def sweep_fn(params, n_steps, cfg):
     """``logs = f(scenario batch)``: the closed loop vmapped over scenarios, compiled once
     for the batch shape (one XLA program for the whole sweep)."""
-    one = lambda scen: closed_loop.simulate(params, mpc.TUNED, scen, n_steps, cfg)[1]  # noqa: E731
+    one = lambda scen: closed_loop.simulate(params, mpc.MPCWeights(), scen, n_steps, cfg)[1]  # noqa: E731
     return jax.jit(jax.vmap(one))
 
 
@@ -96,7 +97,7 @@ def main(argv=None):
         ax0.plot(mus[lost], np.asarray(dep)[lost], "rx", ms=10, label="left the road")
         ax0.legend()
     ax0.set(xlabel="patch friction mu_low [-]", ylabel="max departure from APF path [m]",
-            title="4wisd-dyc, oracle forces, tuned MPC weights, paper scene")
+            title="4wisd-dyc, oracle forces, paper MPC weights, paper scene")
     ax0.grid(alpha=0.3)
     x_ref, y_ref = metrics.reference_path(base.scene, speed, a.seconds, dt)
     draw_scene(ax1, base.scene, scenarios.PAPER, x_ref, y_ref)
@@ -112,7 +113,7 @@ def main(argv=None):
     plt.close(fig)
     with open(os.path.join(a.out, "friction-sweep.json"), "w") as f:
         json.dump({"scene": scenarios.PAPER, "seconds": a.seconds, "controller": cfg.controller,
-                   "estimator": cfg.estimator, "mpc_weights": "mpc.TUNED",
+                   "estimator": cfg.estimator, "mpc_weights": "mpc.MPCWeights() (the paper's)",
                    "wall_s": round(wall, 2), "runs": rows}, f, indent=1)
     print(f"-> {a.out}/friction-sweep.json, friction-sweep.png ({wall:.1f} s)")
     return rows

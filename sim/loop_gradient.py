@@ -37,7 +37,7 @@ def objective(params, scen, n_steps, cfg):
     dt = cfg.plant.control_dt
 
     def J(w):
-        weights = mpc.MPCWeights(*(w[i] for i in range(3)))
+        weights = mpc.MPCWeights(*(w[i] for i in range(3)), toe=mpc.TUNED.toe)
         _, log = closed_loop.simulate(params, weights, scen, n_steps, cfg, checkpoint=True)
         # the reference from the start, 20 % longer than the run (the car may outrun it)
         _, y_ref, x_ref = apf.local_path(scen.scene, 0.0, 0.0, scen.speed,

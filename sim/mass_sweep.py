@@ -1,6 +1,7 @@
 """Mass sweep: the paper's scene driven by cars from 20 % lighter to 40 % heavier.
 
-One compiled closed loop (4wisd-dyc, oracle tire forces, the tuned MPC weights, the DYC
+One compiled closed loop (4wisd-dyc, oracle tire forces, the default MPC (the paper's
+weights at a 0.05 s prediction step), the APF planned for the nominal road, the DYC
 bounding r_des by the true friction) vmapped over a VehicleParams pytree whose only
 batched leaf is ``mass``. Everything else is held: the yaw inertia ``iz``, the CG
 position and height, the tires. So the added mass is a payload at the CG (a point mass
@@ -32,7 +33,7 @@ from jax4wis.params import VehicleParams, axes_like
 def sweep_fn(params, scen, n_steps, cfg):
     """``logs = f(params batch)``: the closed loop vmapped over the params pytree, with
     only ``mass`` batched (``axes_like``: None on every other leaf), compiled once."""
-    one = lambda p: closed_loop.simulate(p, mpc.TUNED, scen, n_steps, cfg)[1]  # noqa: E731
+    one = lambda p: closed_loop.simulate(p, mpc.MPCWeights(), scen, n_steps, cfg)[1]  # noqa: E731
     return jax.jit(jax.vmap(one, in_axes=(axes_like(params, mass=0),)))
 
 
@@ -100,7 +101,7 @@ def main(argv=None):
         ax[k].set(xlabel="vehicle mass [kg]", ylabel=label)
         ax[k].grid(alpha=0.3)
     ax[0].legend(fontsize=8)
-    fig.suptitle(f"4wisd-dyc, oracle forces, tuned MPC weights, paper scene, patch mu "
+    fig.suptitle(f"4wisd-dyc, oracle forces, paper MPC weights, paper scene, patch mu "
                  f"{a.mu_low:g}")
     fig.tight_layout()
     fig.savefig(os.path.join(a.out, "mass-sweep.png"), dpi=110)

@@ -105,3 +105,36 @@ def test_low_friction_reference_is_gentler_and_still_clears():
     assert ay(phi_w) <= 0.8 * 0.2 * 9.81 * (1 + 1e-4) < ay(phi_d)
     beside = np.abs(x_w - 80.0) <= 0.5 * (metrics.CAR_LENGTH + 4.5)
     assert np.min(y_w[beside]) > PASS_OFFSET
+
+
+def test_planner_that_knows_the_friction_map_looks_one_second_ahead():
+    """With ``plan_road`` the bound is 0.8 g times the lowest friction of the next 1 s of
+    road: a 0.2 patch 20 m ahead at 80 km/h (22.2 m in 1 s) sets it, one 40 m ahead not."""
+    from jax4wis.params import RoadParams
+
+    road = RoadParams.patch(0.85, 0.2, 100.0, 150.0)
+    scene = apf.for_speed(V80, 0.85, obstacle_x=1e4, plan_road=road)
+    near = float(apf.lateral_bound(scene, 80.0, 0.0, V80))
+    far = float(apf.lateral_bound(scene, 60.0, 0.0, V80))
+    np.testing.assert_allclose(near, 0.8 * 0.2 * 9.81, rtol=1e-4)
+    np.testing.assert_allclose(far, 0.8 * 0.85 * 9.81, rtol=1e-4)
+    # split-mu under one wheel track only: the mean of the two tracks
+    split = RoadParams.patch(0.85, 0.25, 100.0, 150.0, 0.0, 1e6)
+    s2 = apf.for_speed(V80, 0.85, obstacle_x=1e4, plan_road=split)
+    np.testing.assert_allclose(float(apf.lateral_bound(s2, 120.0, 0.0, V80)),
+                               0.8 * 9.81 * 0.5 * (0.85 + 0.25), rtol=1e-4)
+
+
+def test_turn_never_heads_for_a_road_edge_faster_than_it_can_stop():
+    """0.3 m from where the car's side meets the left edge, with a field pulling further
+    left, the heading settles at asin(sqrt(2 a 0.3) / v): the lateral speed v sin(phi) it
+    can still stop within the 0.3 m at the bound a."""
+    scene = apf.Scene(obstacle_x=1e4, lane_y=7.0, a_lane=-5.0)   # a valley beyond the edge
+    y = float(scene.edge_left) - float(scene.car_half_width) - 0.3
+    a = float(scene.a_lat_max)
+    cap = np.arcsin(np.sqrt(2 * a * 0.3) / V80)
+    assert float(apf.heading(scene, 50.0, y, V80)) > cap   # the field alone asks more
+    phi = 0.0
+    for _ in range(300):   # turning at the rate bound, then held at the edge bound
+        phi = float(apf.turn(scene, phi, 50.0, y, V80, 0.01))
+    np.testing.assert_allclose(phi, cap, rtol=1e-5)

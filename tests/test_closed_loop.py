@@ -107,21 +107,43 @@ def test_paper_scenario_4wisd_dyc_clears_the_obstacle_and_stays_on_the_road():
 
 @pytest.mark.parametrize("controller", closed_loop.CONTROLLERS)
 def test_no_toe_drift_on_a_straight_road(controller):
-    """3 s of straight driving at 80 km/h: each axle's toe (left minus right steer) stays
-    under 0.5 deg with the paper's weights and with the tuned ones. The control model
-    cannot see a symmetric toe, so without the toe term the tuned weights let it drift
-    (the last row, which must drift for the test to mean anything)."""
+    """3 s of straight driving at 80 km/h with the tuned weights (Q = 50, R = 1) at their
+    0.01 s prediction step, where the drift shows: with the toe term each axle's toe
+    (left minus right steer) stays under 0.5 deg; without it, it drifts past 0.5 deg
+    (1.6-20 deg measured), which the control model cannot see. (The default weights at
+    0.05 s move the wheels too little to drift; their toe at the end of the paper scene
+    is checked above and in reproduce's runs.)"""
+    import dataclasses
+
     from jax4wis.dyc import DYCConfig
 
     scen = scenarios.Scenario(road=RoadParams.uniform(0.85),
                               scene=apf.for_speed(units.kmh(80.0), obstacle_x=1e4),
                               speed=jnp.asarray(units.kmh(80.0)))
     cfg = closed_loop.LoopConfig(controller=controller, dyc=DYCConfig(mu_mode="oracle"))
-    ws = [mpc.MPCWeights(), mpc.TUNED, mpc.TUNED.replace(toe=0.0)]
+    cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, dt_pred=cfg.mpc.dt))
+    ws = [mpc.TUNED, mpc.TUNED.replace(toe=0.0)]
     wb = jax.tree.map(lambda *v: jnp.stack([jnp.asarray(x, jnp.float32) for x in v]), *ws)
     delta = jax.jit(jax.vmap(lambda w: closed_loop.simulate(P, w, scen, 300, cfg)[1].delta))(wb)
     d = np.rad2deg(np.asarray(delta[:, -1], np.float64))
     toe = np.abs(np.stack([d[:, 0] - d[:, 1], d[:, 2] - d[:, 3]], 1))
-    assert np.all(toe[:2] < 0.5), toe
-    if controller == "fws":   # the front toe drifts without the term (3.1 deg measured)
-        assert toe[2, 0] > 0.5, toe
+    assert np.all(toe[0] < 0.5), toe
+    assert np.max(toe[1]) > 0.5, toe
+
+
+def test_force_rmse_is_over_the_steps_before_the_run_was_stopped(straight_runs):
+    """A log whose car is frozen (off_road) from step 60: the RMSE is over steps 0-59."""
+    batch, log = straight_runs
+    g = jax.tree.map(lambda v: np.asarray(v)[1].astype(np.float64), log)
+    rng = np.random.default_rng(0)
+    fy_hat = g.fy + rng.normal(0.0, 100.0, g.fy.shape)
+    fy_hat[60:] += 5000.0   # what a frozen car's estimate could be: not counted
+    off = np.zeros(len(g.x))
+    off[60:] = 1.0
+    g = g._replace(fy_hat=fy_hat, off_road=off)
+    sc = jax.tree.map(lambda v: v[1], batch)
+    m = metrics.compute(g, sc.scene, float(sc.speed), P, 0.01, 1.0)
+    want = np.sqrt(np.mean((g.fy[:60] - fy_hat[:60]) ** 2, axis=0))
+    np.testing.assert_allclose([m["rmse_fy_N"][w] for w in ("FL", "FR", "RL", "RR")], want,
+                               rtol=1e-12)
+    assert m["rmse_steps"] == 60

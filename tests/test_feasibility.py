@@ -2,6 +2,7 @@
 an optimal-control LP for the reachable offset, hand arithmetic for the paper's scene, and
 the patch geometry for split-mu friction."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -164,3 +165,24 @@ def test_bad_speed(speed):
 def test_bad_margin():
     with pytest.raises(ValueError, match="margin"):
         feasibility.label(V_PAPER, apf.Scene(), RoadParams(), margin=-0.1)
+
+
+def test_split_mu_scenes_are_sampled_on_one_side_of_the_lane_centre():
+    from jax4wis import road as road_mod
+    from jax4wis import scenarios
+
+    specs = scenarios.sample(dataclasses.replace(scenarios.SWEEP, split_share=1.0), 40, 0, 3)
+    sides = set()
+    for sp in specs:
+        assert (sp["patch_y0_m"], sp["patch_y1_m"]) in ((0.0, 1e6), (-1e6, 0.0))
+        sc = scenarios.from_spec(sp)
+        xm = 0.5 * (sp["patch_x0_m"] + sp["patch_x1_m"])
+        left, right = (float(road_mod.friction(sc.road, xm, yy)) for yy in (1.0, -1.0))
+        on_left = sp["patch_y0_m"] == 0.0
+        sides.add(on_left)
+        np.testing.assert_allclose(left if on_left else right, sp["mu_low"], rtol=1e-5)
+        np.testing.assert_allclose(right if on_left else left, 0.85, rtol=1e-5)
+    assert sides == {True, False}
+    # without split_share the draws are those of ranges without it (no extra draws)
+    plain = scenarios.sample(dataclasses.replace(scenarios.SWEEP, split_share=0.0), 5, 0, 3)
+    assert all("patch_y0_m" not in sp for sp in plain)

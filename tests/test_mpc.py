@@ -257,3 +257,43 @@ def test_solve_batch_compacted_matches_osqp():
                              *[np.asarray(v[i], np.float64) for v in soft])
         err = np.rad2deg(np.max(np.abs(np.asarray(got.z[i, :4], np.float64) - ref_z[:4])))
         assert err < FIRST_MOVE_TOL_DEG, (i, err)
+
+
+def test_default_qp_is_the_cost_written_out_with_toe_and_per_move_bounds():
+    """The default MPC (0.05 s prediction step, toe term): 1/2 z'Pz + q'z equals the cost
+    written out move by move, sum_k Q (ref_k - y_k(z))^2 + R |dU|^2 + toe sum_k |T u_k|^2
+    with u_k = u_prev + du_1 + ... + du_k, up to a constant; the first move's rate bound is
+    one control period's, the later moves' one prediction step's."""
+    cfg = mpc.MPCConfig()
+    w = mpc.MPCWeights(q_phi=3.0, q_y=2.0, r=500.0, toe=700.0)
+    with jax.enable_x64(True):
+        x0, u0, fx = _point(3)
+        phi, y, _ = apf.local_path(apf.Scene(), 30.0, float(x0[4]), x0[0], cfg.n_pred,
+                                   cfg.dt_pred)
+        ref = np.asarray(jnp.stack([phi, y], 1).reshape(-1))
+        a, b, f0 = mpc.linearize(P, x0, u0, fx)
+        f_mat, h_mat, e_vec = mpc.condense(*mpc.augment(*mpc.discretize(
+            a, b, f0, x0, u0, cfg.dt_pred)), cfg.n_pred, cfg.n_ctrl)
+        pm, q, am, lo, hi, xs, _ = mpc.build_qp(cfg, w, f_mat, h_mat, e_vec,
+                                                jnp.concatenate([x0, u0]), ref, u0)
+        pm, q = np.asarray(pm), np.asarray(q)
+        free = np.asarray(f_mat) @ np.concatenate([x0, u0]) + np.asarray(e_vec)
+        hm, up = np.asarray(h_mat), np.asarray(u0)
+
+        def cost(z):
+            yk = free + hm @ z
+            qd = np.tile([3.0, 2.0], cfg.n_pred)
+            moves = z.reshape(cfg.n_ctrl, 4)
+            u = up + np.cumsum(moves, axis=0)
+            toe = (u[:, 0] - u[:, 1]) ** 2 + (u[:, 2] - u[:, 3]) ** 2
+            return np.sum(qd * (ref - yk) ** 2) + 500.0 * np.sum(z**2) + 700.0 * np.sum(toe)
+
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            z = 0.01 * rng.normal(size=pm.shape[0])
+            np.testing.assert_allclose(0.5 * z @ pm @ z + q @ z, cost(z) - cost(0 * z),
+                                       rtol=1e-9, atol=1e-12)
+    nu = 4 * cfg.n_ctrl
+    span = (np.asarray(hi) - np.asarray(lo))[nu:]   # the increment rows, after the u rows
+    want = 2 * cfg.du_max * np.repeat([cfg.dt] + [cfg.dt_pred] * (cfg.n_ctrl - 1), 4)
+    np.testing.assert_allclose(span, want, rtol=1e-12)

@@ -320,7 +320,7 @@ def _build_parser():
         "closed loop (plant, estimator, APF, MPC with its QP differentiated implicitly, DYC), "
         "or by the GP-EI Bayesian optimiser on the same smooth metric (departure from the "
         "APF path, side-slip and effort), and report it before and after on as many held-out "
-        "scenarios. Both start from the shipped settings (mpc.TUNED, DYCGains()) and search "
+        "scenarios. Both start from the tuned weights at their 0.01 s prediction step (mpc.TUNED) and DYCGains() and search "
         "a box of --range-factor either side in log space. Writes setup.json, "
         "scenarios.json, METHOD/history.jsonl (every evaluation, before the next), "
         "summary.json, tuning.png (metric against wall time) and report.md. The same "

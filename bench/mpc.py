@@ -37,11 +37,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import osqp
-import scipy.sparse as sp
 
 import _results  # noqa: E402  (bench/ is on sys.path when run as a script)
 from jax4wis import apf, closed_loop, dyc, mpc, qp, scenarios
 from jax4wis.params import VehicleParams
+from jax4wis.testing import qp_reference
 
 #: the loop the QPs are recorded from and the throughput is measured on
 LOOP = closed_loop.LoopConfig(stop_off_road=True, dyc=dyc.DYCConfig(mu_mode="oracle"))
@@ -117,33 +117,14 @@ def subset(qps, idx):
 
 
 def slack_form(qps, i):
-    """QP ``i`` with one explicit slack s >= 0 per soft row (float64): variables
-    x = [z, s], cost 1/2 z'Pz + q'z + w1's + 1/2 s' diag(w2) s, rows l <= A z <= u,
-    S z - s <= us, S z + s >= ls. The same problem as the soft rows' (at a solution s
-    is the violation). Returns (H, f, G, gl, gu, n_z) with the bound s >= 0 as the last
-    k rows of G."""
+    """QP ``i`` with one explicit slack s >= 0 per soft row, float64
+    (``jax4wis.testing.qp_reference.slack_form``): (H, f, G, gl, gu, n_z) with the bound
+    s >= 0 as the last k rows of G."""
     g = {k: np.asarray(v[i] if k != "A" else v, np.float64) for k, v in qps.items()
          if k in _KEYS + ("A",)}
-    n, m, k = g["q"].shape[0], g["lo"].shape[0], g["ls"].shape[0]
-    h = np.zeros((n + k, n + k))
-    h[:n, :n] = 0.5 * (g["P"] + g["P"].T)
-    h[n:, n:] = np.diag(g["w2"])
-    f = np.concatenate([g["q"], g["w1"]])
-    eye, zk = np.eye(k), np.zeros((m, k))
-    gm = np.vstack([np.hstack([g["A"], zk]), np.hstack([g["S"], -eye]),
-                    np.hstack([g["S"], eye]), np.hstack([np.zeros((k, n)), eye])])
-    inf = np.full(k, np.inf)
-    gl = np.concatenate([g["lo"], -inf, g["ls"], np.zeros(k)])
-    gu = np.concatenate([g["hi"], g["us"], inf, inf])
-    return h, f, gm, gl, gu, n
-
-
-def _osqp_solve(h, f, gm, gl, gu, eps, polish):
-    m = osqp.OSQP()
-    m.setup(sp.csc_matrix(np.triu(h)), f, sp.csc_matrix(gm), np.maximum(gl, -1e30),
-            np.minimum(gu, 1e30), eps_abs=eps, eps_rel=eps, polishing=polish, verbose=False,
-            max_iter=200000)
-    return m.solve()
+    form = qp_reference.slack_form(g["P"], g["q"], g["A"], g["lo"], g["hi"], g["S"],
+                                   g["ls"], g["us"], g["w1"], g["w2"])
+    return (*form, g["q"].shape[0])
 
 
 def reference(qps):
@@ -151,7 +132,7 @@ def reference(qps):
     and OSQP's status of each."""
     ref, ok = [], []
     for i in range(qps["q"].shape[0]):
-        r = _osqp_solve(*slack_form(qps, i)[:5], 1e-10, True)
+        r = qp_reference.osqp_solve(*slack_form(qps, i)[:5], 1e-10, True)
         ref.append(r.x[:4])
         ok.append(r.info.status == "solved")
     return np.stack(ref), np.asarray(ok)
@@ -217,7 +198,7 @@ def bench_ours(qps, ref, constrained, qset, repeats, settings=mpc.MPC_QP):
     runs = [("ours: ADMM + polish, compacted batch (qp.solve_batch), float32",
              jax.jit(lambda pm, q, a, lo, hi, xs, s: qp.solve_batch(
                  pm, q, a, lo, hi, x_scale=xs, soft=s, settings=settings))),
-            ("ours: ADMM + polish, vmap(qp.solve) (the loop's path), float32",
+            ("ours: ADMM + polish, vmap(qp.solve) (uncompacted), float32",
              jax.jit(jax.vmap(lambda pm, q, a, lo, hi, xs, s: qp.solve(
                  pm, q, a, lo, hi, x_scale=xs, soft=s, settings=settings), in_axes=_AXES)))]
     rows = []
@@ -252,7 +233,7 @@ def bench_osqp(qps, ref, constrained, qset, eps):
     n = qps["q"].shape[0]
     forms = [slack_form(qps, i)[:5] for i in range(n)]
     t0 = time.perf_counter()
-    sols = [_osqp_solve(*fm, eps, False) for fm in forms]
+    sols = [qp_reference.osqp_solve(*fm, eps, False) for fm in forms]
     wall = time.perf_counter() - t0
     ok = np.asarray([s.info.status == "solved" for s in sols])
     return _row(f"OSQP C {osqp.__version__} one at a time (setup + solve), eps {eps:g}, slack "

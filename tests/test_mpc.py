@@ -6,11 +6,10 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import osqp
 import pytest
-import scipy.sparse as sp
 
 from jax4wis import apf, mpc, qp, units
+from jax4wis.testing import qp_reference as reference
 from jax4wis.params import VehicleParams
 
 P = VehicleParams()
@@ -61,16 +60,6 @@ def test_condensed_prediction_equals_a_step_by_step_rollout():
         np.testing.assert_allclose(np.asarray(x1), np.asarray(x0 + CFG.dt * f0), rtol=1e-12)
 
 
-def _osqp(p, q, a, lo, hi):
-    m = osqp.OSQP()
-    m.setup(sp.csc_matrix(np.triu(p)), q, sp.csc_matrix(a), np.maximum(lo, -1e30),
-            np.minimum(hi, 1e30), eps_abs=1e-10, eps_rel=1e-10, max_iter=200000,
-            polishing=True, verbose=False)
-    r = m.solve()
-    assert r.info.status == "solved"
-    return r.x
-
-
 @pytest.mark.parametrize("seed", range(6))
 def test_paper_weight_qp_matches_osqp(seed):
     """Real MPC QPs of the paper scenario (paper weights) against OSQP to 1e-3 deg."""
@@ -83,7 +72,7 @@ def test_paper_weight_qp_matches_osqp(seed):
     pm, q, am, lo, hi, xs, _ = mpc.build_qp(CFG, mpc.MPCWeights(), f_mat, h_mat, e_vec,
                                             jnp.concatenate([x0, u0]), ref, u0)
     res = jax.jit(qp.solve)(pm, q, am, lo, hi, x_scale=xs)
-    ref_z = _osqp(*[np.asarray(v, np.float64) for v in (pm, q, am, lo, hi)])
+    ref_z = reference.solve(*[np.asarray(v, np.float64) for v in (pm, q, am, lo, hi)])
     assert int(res.status) == qp.SOLVED
     err = np.rad2deg(np.max(np.abs(np.asarray(res.z[:4], np.float64) - ref_z[:4])))
     assert err < FIRST_MOVE_TOL_DEG, err
@@ -129,7 +118,7 @@ def test_constrained_mpc_qps_match_osqp(method):
     for i, (pm, q, am, lo, hi, _) in enumerate(qps):
         if not solved[i]:
             continue
-        ref_z = _osqp(*[np.asarray(v, np.float64) for v in (pm, q, am, lo, hi)])
+        ref_z = reference.solve(*[np.asarray(v, np.float64) for v in (pm, q, am, lo, hi)])
         err = np.rad2deg(np.max(np.abs(np.asarray(res.z[i, :4], np.float64) - ref_z[:4])))
         assert err < FIRST_MOVE_TOL_DEG, (i, err)
         az = np.asarray(am, np.float64) @ np.asarray(res.z[i], np.float64)
@@ -137,27 +126,9 @@ def test_constrained_mpc_qps_match_osqp(method):
         assert np.all(az >= np.asarray(lo) - tol) and np.all(az <= np.asarray(hi) + tol)
 
 
-def _osqp_slacks(pm, q, am, lo, hi, sm, ls, us, w1, w2):
-    """OSQP on the soft-row problem written with explicit slacks: x = [z, s_l, s_u]."""
-    n, m, k = q.shape[0], lo.shape[0], ls.shape[0]
-    big_p = np.zeros((n + 2 * k,) * 2)
-    big_p[:n, :n] = pm
-    big_p[n:, n:] = np.diag(np.concatenate([w2, w2]))
-    big_q = np.concatenate([q, w1, w1])
-    rows = [np.hstack([am, np.zeros((m, 2 * k))]),
-            np.hstack([sm, np.eye(k), np.zeros((k, k))]),     # S z + s_l >= ls
-            np.hstack([sm, np.zeros((k, k)), -np.eye(k)]),    # S z - s_u <= us
-            np.hstack([np.zeros((2 * k, n)), np.eye(2 * k)])]  # s >= 0
-    big_l = np.concatenate([lo, ls, -np.inf * np.ones(k), np.zeros(2 * k)])
-    big_u = np.concatenate([hi, np.inf * np.ones(k), us, np.inf * np.ones(2 * k)])
-    return _osqp(big_p, big_q, np.vstack(rows), big_l, big_u)[:n]
-
-
 def test_soft_rows_match_osqp_with_explicit_slacks():
     """Soft rows (penalty eliminated in the ADMM prox) against OSQP solving the same
-    problem with explicit slack variables s_l, s_u >= 0:
-    min 1/2 z'Pz + q'z + sum w1 (s_l + s_u) + w2/2 (s_l^2 + s_u^2),
-    ls - s_l <= S z <= us + s_u, hard rows as they are."""
+    problem with explicit slack variables (``jax4wis.testing.qp_reference``)."""
     rng = np.random.default_rng(11)
     n, m, k = 6, 6, 5
     for trial in range(4):
@@ -177,7 +148,7 @@ def test_soft_rows_match_osqp_with_explicit_slacks():
         res = jax.jit(functools.partial(qp.solve, settings=qp.QPSettings(tol=tol)))(
             *[jnp.asarray(v, jnp.float32) for v in (pm, q, am, lo, hi)], soft=soft)
         assert int(res.status) == qp.SOLVED
-        ref_z = _osqp_slacks(pm, q, am, lo, hi, sm, ls, us, w1, w2)
+        ref_z = reference.solve(pm, q, am, lo, hi, (sm, ls, us, w1, w2))
         viol = np.maximum(sm @ ref_z - us, ls - sm @ ref_z)
         if trial == 0:
             assert viol.max() > 0.05  # the penalties are in play, not just the hard rows
@@ -212,7 +183,7 @@ def test_random_box_qps_match_osqp():
         am = rng.normal(size=(m, n))
         lo, hi = -rng.uniform(0.1, 1.0, m), rng.uniform(0.1, 1.0, m)
         res = jax.jit(qp.solve)(*[jnp.asarray(v, jnp.float32) for v in (pm, q, am, lo, hi)])
-        ref_z = _osqp(pm, q, am, lo, hi)
+        ref_z = reference.solve(pm, q, am, lo, hi)
         assert int(res.status) == qp.SOLVED
         np.testing.assert_allclose(np.asarray(res.z, np.float64), ref_z, atol=2e-3)
 
@@ -234,7 +205,7 @@ def test_solve_batch_compacted_matches_osqp():
     assert np.all(np.asarray(res.status) == qp.SOLVED)
     assert np.max(np.asarray(res.iterations)) > 10  # some went on to the second phase
     for i, (p_i, q_i, a_i, lo_i, hi_i, _) in enumerate(qps):
-        ref_z = _osqp(*[np.asarray(v, np.float64) for v in (p_i, q_i, a_i, lo_i, hi_i)])
+        ref_z = reference.solve(*[np.asarray(v, np.float64) for v in (p_i, q_i, a_i, lo_i, hi_i)])
         err = np.rad2deg(np.max(np.abs(np.asarray(res.z[i, :4], np.float64) - ref_z[:4])))
         assert err < FIRST_MOVE_TOL_DEG, (i, err)
         az = np.asarray(a_i, np.float64) @ np.asarray(res.z[i], np.float64)
@@ -253,8 +224,8 @@ def test_solve_batch_compacted_matches_osqp():
     assert np.sum(~np.asarray(got.unconstrained)) >= 6 and solved.sum() >= 10
     assert not solved[3] or bool(got.unconstrained[3])  # no iterations allowed: no work
     for i in np.flatnonzero(solved):
-        ref_z = _osqp_slacks(*[np.asarray(v[i], np.float64) for v in (pm, q, am, lo, hi)],
-                             *[np.asarray(v[i], np.float64) for v in soft])
+        ref_z = reference.solve(*[v[i] for v in (pm, q, am, lo, hi)],
+                                [v[i] for v in soft])
         err = np.rad2deg(np.max(np.abs(np.asarray(got.z[i, :4], np.float64) - ref_z[:4])))
         assert err < FIRST_MOVE_TOL_DEG, (i, err)
 

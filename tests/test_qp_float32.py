@@ -11,10 +11,9 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from jax4wis import apf, mpc, qp
+from jax4wis.testing import qp_reference as reference
 from jax4wis.params import VehicleParams
 
 FIRST_MOVE_TOL_DEG = 1e-3
@@ -48,26 +47,6 @@ def _qps(n=48, seed=3):
     return jax.tree.map(np.asarray, out)
 
 
-def _osqp_slacks(pm, q, am, lo, hi, sm, ls, us, w1, w2):
-    """OSQP (float64, 1e-10, polished) on the soft-row problem with one explicit slack
-    s >= 0 per soft row: S z - s <= us, S z + s >= ls, penalty w1 s + w2/2 s^2."""
-    n, m, k = q.shape[0], lo.shape[0], ls.shape[0]
-    big_p = np.zeros((n + k,) * 2)
-    big_p[:n, :n] = pm
-    big_p[n:, n:] = np.diag(w2)
-    rows = np.vstack([np.hstack([am, np.zeros((m, k))]), np.hstack([sm, -np.eye(k)]),
-                      np.hstack([sm, np.eye(k)]), np.hstack([np.zeros((k, n)), np.eye(k)])])
-    inf = np.full(k, 1e30)
-    solver = osqp.OSQP()
-    solver.setup(sp.csc_matrix(np.triu(big_p)), np.concatenate([q, w1]), sp.csc_matrix(rows),
-                 np.concatenate([np.maximum(lo, -1e30), -inf, ls, np.zeros(k)]),
-                 np.concatenate([np.minimum(hi, 1e30), us, inf, inf]), eps_abs=1e-10,
-                 eps_rel=1e-10, max_iter=200000, polishing=True, verbose=False)
-    r = solver.solve()
-    assert r.info.status == "solved"
-    return r.x[:n]
-
-
 def test_float32_solved_first_moves_match_float64_and_polish_is_accepted():
     pm, q, am, lo, hi, xs, soft = _qps()
     n = q.shape[0]
@@ -79,9 +58,8 @@ def test_float32_solved_first_moves_match_float64_and_polish_is_accepted():
     solved = np.asarray(res.status) == qp.SOLVED
     constrained = ~np.asarray(res.unconstrained)
 
-    ref = np.stack([_osqp_slacks(*[np.asarray(v[i], np.float64) for v in (pm, q, am, lo, hi)],
-                                 *[np.asarray(v[i], np.float64) for v in soft])
-                    for i in range(n)])
+    ref = np.stack([reference.solve(*[v[i] for v in (pm, q, am, lo, hi)],
+                                    [v[i] for v in soft]) for i in range(n)])
     # the QPs are the intended ones: constrained, with hard and soft rows in play
     az = np.einsum("bmn,bn->bm", am.astype(np.float64), ref)
     tight = 1e-7 * np.maximum(1.0, np.abs(az))

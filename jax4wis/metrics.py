@@ -85,9 +85,8 @@ def compute(log, scene: apf.Scene, speed, params, dt, seconds):
         "rmse_fx_N": {w: float(v) for w, v in zip(WHEELS, rx)},
         "rmse_fy_N": {w: float(v) for w, v in zip(WHEELS, ry)},
         "rmse_steps": int(np.sum(live)),
-        "qp_not_converged_steps": int(np.sum((g["qp_status"] != 1) & (g["off_road"] == 0))
-                                      if "off_road" in g else np.sum(g["qp_status"] != 1)),
-        "frozen_off_road_steps": int(np.sum(g["off_road"] > 0)) if "off_road" in g else 0,
+        "qp_not_converged_steps": int(np.sum((g["qp_status"] != 1) & live)),
+        "frozen_off_road_steps": int(np.sum(~live)),
         "slack_active_steps": int(np.sum(g["soft_active"] > 0)),
         "qp_mean_iterations": float(np.mean(g["qp_iterations"])),
         "steer_effort_rms_deg_s": float(np.rad2deg(np.sqrt(np.mean(steer_rate**2)))),

@@ -35,6 +35,11 @@ import jax.numpy as jnp
 from flax import struct
 
 from jax4wis import road as road_mod
+from jax4wis.params import MU_NOMINAL
+from jax4wis.units import G
+
+#: the share of the assumed friction the reference may ask as lateral acceleration
+ACCEL_SHARE = 0.8
 
 
 def _f(x):
@@ -64,7 +69,7 @@ class Scene:
     # [m/s^2] the reference's lateral acceleration bound: its heading turns at most at
     # a_lat_max / v_x (``local_path``); ``for_speed`` sets it from the friction the
     # planner assumes
-    a_lat_max: jax.Array = _f(0.8 * 0.85 * 9.81)
+    a_lat_max: jax.Array = _f(ACCEL_SHARE * MU_NOMINAL * G)
     car_half_width: jax.Array = _f(0.925)  # [m] the car's half width, for the edge bound
     # the friction map the planner knows (``params.RoadParams``; None: it assumes the
     # friction behind ``a_lat_max`` everywhere). With a map, the bound at a point is
@@ -172,14 +177,7 @@ TAU_X = 1.125
 #: v_d = (1 + LEAD) v: the paper's 25 m/s at 80 km/h; the velocity field's forward pull
 #: gamma_v (v_d - v_x) then scales with the speed, so the field's path scales with it
 LEAD = 0.125
-#: the share of the assumed friction the reference may ask as lateral acceleration
-ACCEL_SHARE = 0.8
-
-
-G = 9.81  # [m/s^2]
-
-
-def for_speed(speed, mu_plan=0.85, **fields) -> Scene:
+def for_speed(speed, mu_plan=MU_NOMINAL, **fields) -> Scene:
     """The scene for a car planned to drive at ``speed`` [m/s] on a road whose friction
     it takes to be ``mu_plan``: sigma_x = TAU_X speed, v_d = (1 + LEAD) speed,
     a_lat_max = ACCEL_SHARE mu_plan g; ``fields`` set the rest (e.g. ``obstacle_x``, or

@@ -54,6 +54,10 @@ LOOP_CHANNELS = sensors.CHANNELS + tuple(f"steer_cmd_{w}" for w in WHEELS) + tup
     f"torque_cmd_{w}" for w in WHEELS)
 
 
+#: side-slip from estimated forces (``LoopConfig.sideslip``)
+SIDESLIP = ("observer", "integrate")
+
+
 @dataclasses.dataclass(frozen=True)
 class LoopConfig:
     """Static closed-loop settings.
@@ -72,6 +76,11 @@ class LoopConfig:
       mpc, dyc: controller settings.
       speed_kp: [1/s], speed_ki: [1/s^2] PI gains on the speed error (as accelerations).
       integ_max: [m/s] clamp of the PI integrator (anti-windup).
+      sideslip: how the ``lstm`` and ``none`` estimators get side-slip from their forces
+        (``SIDESLIP``): "observer" (``models.sideslip_observer_step``: eq. 21 pulled toward
+        the axles' linear-tire side-slip while the tires are in their linear range, with
+        the friction the DYC assumes) or "integrate" (the paper's eq. 21-22, open loop).
+      sideslip_gain: [1/s] the observer's pull at fully linear tires.
     """
 
     controller: str = "4wisd-dyc"
@@ -85,6 +94,8 @@ class LoopConfig:
     noise_case: int = 0
     ekf: ekf.EKFConfig = ekf.EKFConfig()
     stop_off_road: bool = False
+    sideslip: str = "observer"
+    sideslip_gain: float = 2.0
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -93,6 +104,10 @@ class LoopConfig:
             raise ValueError(f"estimator: one of {ESTIMATORS}, got {self.estimator!r}")
         if self.noise_case not in (0, 1, 2):
             raise ValueError(f"noise_case: 0, 1 or 2, got {self.noise_case!r}")
+        if self.sideslip not in SIDESLIP:
+            raise ValueError(f"sideslip: one of {SIDESLIP}, got {self.sideslip!r}")
+        if not self.sideslip_gain >= 0:
+            raise ValueError(f"sideslip_gain: must be >= 0 [1/s], got {self.sideslip_gain}")
         if abs(self.plant.control_dt - self.mpc.dt) > 1e-12:
             raise ValueError(f"mpc.dt {self.mpc.dt} must equal the control period "
                              f"{self.plant.control_dt}")
@@ -111,7 +126,7 @@ class Carry(NamedTuple):
     warm: qp.QPResult     # shifted previous QP solution
     r_t: jax.Array        # [rad/s] lagged desired yaw rate (DYC)
     integ: jax.Array      # [m/s] PI integrator
-    beta_hat: jax.Array   # [rad] side-slip estimate (eq. 21-22: ``none``, ``lstm``)
+    beta_hat: jax.Array   # [rad] side-slip estimate (``none``, ``lstm``: ``LoopConfig.sideslip``)
     torque_prev: jax.Array  # (4,) [N m] torque command of the last step
     k: jax.Array          # control-step counter (keys the sensor noise)
     ekf: object           # ekf.State for ``estimator="ekf"``, else ()
@@ -222,6 +237,24 @@ def _readings(key, cfg: LoopConfig, gain, consumer, s, out):
     return sensors.add_noise(key, m, std)
 
 
+def _friction(params, cfg: LoopConfig, out, fx_hat, fy_hat):
+    """(mu the DYC's bound and the side-slip observer assume, quasi-static loads (4,))."""
+    fz_qs = models.quasi_static_loads(params, out.ax, out.ay)
+    util = jnp.max(jnp.sqrt(fx_hat**2 + fy_hat**2) / jnp.maximum(fz_qs, 1.0))
+    mu = dyc.friction_for_bound(cfg.dyc, jnp.mean(out.mu), jnp.clip(util, 0.1, 1.2))
+    return mu, fz_qs
+
+
+def _sideslip(params, cfg: LoopConfig, beta_hat, s, out, fx, fy):
+    """(beta, vy) from the estimated forces, by ``cfg.sideslip``."""
+    dt = cfg.plant.control_dt
+    if cfg.sideslip == "integrate":
+        return models.sideslip_step(params, beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
+    mu, fz_qs = _friction(params, cfg, out, fx, fy)
+    return models.sideslip_observer_step(params, beta_hat, s.vx, s.r, s.delta, fx, fy, fz_qs,
+                                         mu, dt, cfg.sideslip_gain)
+
+
 def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
     """(fx_hat, fy_hat, beta_hat, vy_hat, ekf state, lstm carry) of the estimator."""
     dt = cfg.plant.control_dt
@@ -241,14 +274,14 @@ def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
         idx = [LOOP_CHANNELS.index(ch) for ch in lstm_est.config.input_channels]
         carry, y = lstm.step(lstm_est, c.lstm, avail[jnp.asarray(idx)])
         fx, fy = y[:4], y[4:8]
-        beta, vy = models.sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
+        beta, vy = _sideslip(params, cfg, c.beta_hat, s, out, fx, fy)
         return fx, fy, beta, vy, c.ekf, carry
     # "none": linear-tire guess driven by the known motor torques
     vx = jnp.maximum(s.vx, 1.0)
     vy_hat = vx * jnp.tan(c.beta_hat)
     fx = s.torque / params.r_eff
     fy = models.linear_lateral_forces(params, s.delta, vx, vy_hat, s.r)
-    beta, vy = models.sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
+    beta, vy = _sideslip(params, cfg, c.beta_hat, s, out, fx, fy)
     return fx, fy, beta, vy, c.ekf, c.lstm
 
 
@@ -276,12 +309,10 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
                                    active)
 
     if cfg.controller == "4wisd-dyc":
-        mu_true = jnp.mean(out.mu)
-        fz_qs = models.quasi_static_loads(params, out.ax, out.ay)
-        util = jnp.max(jnp.sqrt(fx_hat**2 + fy_hat**2) / jnp.maximum(fz_qs, 1.0))
-        mu = dyc.friction_for_bound(cfg.dyc, mu_true, jnp.clip(util, 0.1, 1.2))
+        mu, fz_qs = _friction(params, cfg, out, fx_hat, fy_hat)
         g = dyc.DYCGains() if gains is None else gains
-        r_t, r_des = dyc.desired_yaw_rate(g, params, c.r_t, s.vx, u, mu, dt)
+        r_t, r_des = dyc.desired_yaw_rate(g, params, c.r_t, s.vx, u, mu, dt,
+                                           rear_steer=cfg.dyc.yaw_model == "4ws")
         mz, _ = dyc.yaw_moment(g, params, s.r, r_des, beta_hat, fy_hat, s.delta)
         t_dyc = dyc.torque_split(params, mz, s.delta, fz_qs)
     else:

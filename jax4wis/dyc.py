@@ -3,12 +3,17 @@
 Upper level (eq. 39-47), as docs/design.md section 5 reads the paper:
 
     s = r - r_des + eta (beta_hat - beta_des),          beta_des = 0 (eq. 41)
-    r_o = vx / (L + m vx^2 (lr Cr - lf Cf) / (2 Cf Cr L)) delta_F       (eq. 42, per-tire C)
+    r_o = vx / (L + m vx^2 (lr Cr - lf Cf) / (2 Cf Cr L)) (delta_F - delta_R)
+                                                   (eq. 42 with rear steer, per-tire C)
     tau_r d r_t/dt = r_o - r_t                 (eq. 40 is the lag 1 / (1 + tau_r s))
     r_des = clip(r_t, -0.85 mu g / vx, +0.85 mu g / vx)                (eq. 43)
     Mz = -k1 sat(s / Phi) - k2 s - M_lat(F_hat_y, delta)               (eq. 45)
 
-where M_lat = sum_i Fy_i (x_i cos delta_i + y_i sin delta_i) is the yaw moment of the
+where delta_F, delta_R are the mean front and rear commanded steer. The paper's eq. 42
+has delta_F only, the front-steer bicycle model; the MPC here steers all four wheels, often
+nearly in parallel, and a parallel steer makes almost no yaw rate, so the front-only
+model asks for yaw the car should not make (``DYCConfig.yaw_model = "front"`` keeps the
+paper's form). M_lat = sum_i Fy_i (x_i cos delta_i + y_i sin delta_i) is the yaw moment of the
 estimated lateral forces, with moment arms from the wheel positions (docs/design.md
 section 1; the printed eq. 44-45 mix signs).
 
@@ -37,6 +42,7 @@ from jax4wis import models
 from jax4wis.params import MU_NOMINAL, VehicleParams
 
 MU_MODES = ("nominal", "estimated", "oracle")
+YAW_MODELS = ("4ws", "front")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,14 +50,20 @@ class DYCConfig:
     """Static DYC settings (its gains are ``DYCGains``, arrays). Attributes:
       mu_mode: friction the r_des bound uses: "nominal" (mu_nominal), "estimated", "oracle".
       mu_nominal: [-] the nominal friction.
+      yaw_model: steer the reference yaw rate r_o is computed from: "4ws" (mean front minus
+        mean rear steer, the four-wheel-steer bicycle model) or "front" (the paper's
+        eq. 42, mean front steer only).
     """
 
     mu_mode: str = "nominal"
     mu_nominal: float = MU_NOMINAL
+    yaw_model: str = "4ws"
 
     def __post_init__(self):
         if self.mu_mode not in MU_MODES:
             raise ValueError(f"mu_mode: one of {MU_MODES}, got {self.mu_mode!r}")
+        if self.yaw_model not in YAW_MODELS:
+            raise ValueError(f"yaw_model: one of {YAW_MODELS}, got {self.yaw_model!r}")
         if not self.mu_nominal > 0:
             raise ValueError(f"mu_nominal: must be > 0, got {self.mu_nominal}")
 
@@ -77,9 +89,15 @@ class DYCGains:
         return jax.tree.map(lambda v: jnp.asarray(v, f), self)
 
 
-def desired_yaw_rate(cfg: DYCGains, params, r_t, vx, delta, mu, dt):
-    """Advance the lag state r_t by ``dt`` and return (r_t, r_des) (eq. 40-43)."""
-    r_o = models.bicycle_yaw_rate(params, vx, 0.5 * (delta[0] + delta[1]))
+def desired_yaw_rate(cfg: DYCGains, params, r_t, vx, delta, mu, dt, rear_steer=True):
+    """Advance the lag state r_t by ``dt`` and return (r_t, r_des) (eq. 40-43).
+
+    ``delta`` (4,) is the commanded steer. With ``rear_steer`` (the default) r_o is the
+    four-wheel-steer bicycle model's, from the mean front and the mean rear steer; without
+    it, the paper's eq. 42 from the mean front steer only, which asks yaw of a car whose
+    four wheels steer in parallel (crab) and so make almost none."""
+    delta_r = 0.5 * (delta[2] + delta[3]) if rear_steer else 0.0
+    r_o = models.bicycle_yaw_rate(params, vx, 0.5 * (delta[0] + delta[1]), delta_r)
     r_t = r_t + dt * (r_o - r_t) / cfg.tau_r
     bound = 0.85 * mu * params.g / jnp.maximum(vx, 1.0)
     return r_t, jnp.clip(r_t, -bound, bound)

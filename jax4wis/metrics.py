@@ -82,6 +82,10 @@ def compute(log, scene: apf.Scene, speed, params, dt, seconds):
         "left_road": left,
         "phase_area_rad2_s": float(_hull_area(np.stack([beta, beta_dot], 1))),
         "max_abs_beta_deg": float(np.rad2deg(np.max(np.abs(beta)))),
+        # the log's beta is after each step, beta_hat the estimate the step used (of the
+        # state before it, whose side-slip is the previous beta; 0 at the start)
+        "max_beta_error_deg": float(np.rad2deg(np.max(np.abs(
+            (g["beta_hat"] - np.concatenate([[0.0], beta[:-1]]))[live])))),
         "rmse_fx_N": {w: float(v) for w, v in zip(WHEELS, rx)},
         "rmse_fy_N": {w: float(v) for w, v in zip(WHEELS, ry)},
         "rmse_steps": int(np.sum(live)),

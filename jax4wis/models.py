@@ -45,9 +45,12 @@ def drag_force(params: VehicleParams, vx):
     return 0.5 * params.rho_air * params.cd_area * vx * jnp.abs(vx)
 
 
-def bicycle_yaw_rate(params: VehicleParams, vx, delta_f):
-    """[rad/s] steady-state yaw rate of the linear bicycle model (eq. 42)."""
-    return vx / (params.wheelbase + params.understeer_gradient * vx * vx) * delta_f
+def bicycle_yaw_rate(params: VehicleParams, vx, delta_f, delta_r=0.0):
+    """[rad/s] steady-state yaw rate of the linear bicycle model with front steer
+    ``delta_f`` and rear steer ``delta_r`` [rad]: vx (delta_f - delta_r) / (L + K vx^2).
+    With delta_r = 0 it is the paper's eq. 42; rear steer enters with the opposite sign
+    and the same understeer gradient K (docs/design.md section 5)."""
+    return vx / (params.wheelbase + params.understeer_gradient * vx * vx) * (delta_f - delta_r)
 
 
 def quasi_static_loads(params: VehicleParams, ax, ay):
@@ -62,6 +65,47 @@ def quasi_static_loads(params: VehicleParams, ax, ay):
     f_share, r_share = params.lr / wb, params.lf / wb
     return jnp.stack([front - lat * f_share, front + lat * f_share,
                       rear - lat * r_share, rear + lat * r_share])
+
+
+def axle_lateral_velocity(params: VehicleParams, vx, r, delta, fy):
+    """(vy [m/s], vy per axle (2,)) of the linear tire inverted at each axle.
+
+    An axle whose tires carry Fy_L + Fy_R (``fy`` (4,) [N]) at mean steer delta_a has the
+    slip angle alpha_a = (Fy_L + Fy_R) / (C_L + C_R); alpha_a = delta_a - (vy + x_a r) / vx
+    then gives vy_a = vx (delta_a - alpha_a) - x_a r. The two axles' vy are averaged with
+    weights C_a^2 (an axle-force error dF moves vy_a by vx dF / C_a). Axle sums, not single
+    wheels: an IMU-trained estimator gets the sums far better than the left-right split."""
+    c = cornering_stiffness(params)
+    vx = jnp.maximum(vx, 1.0)
+    ca = jnp.stack([c[0] + c[1], c[2] + c[3]])
+    alpha = jnp.stack([fy[0] + fy[1], fy[2] + fy[3]]) / ca
+    steer = jnp.stack([0.5 * (delta[0] + delta[1]), 0.5 * (delta[2] + delta[3])])
+    xa = jnp.stack([params.lf, -params.lr])
+    vy_a = vx * (steer - alpha) - xa * r
+    w = ca * ca / jnp.sum(ca * ca)
+    return jnp.sum(w * vy_a), vy_a
+
+
+def sideslip_observer_step(params: VehicleParams, beta, vx, r, delta, fx, fy, fz, mu, dt,
+                           gain, linear_share=0.5):
+    """One side-slip observer step (docs/design.md section 4).
+
+    The eq. 21 prediction (``sideslip_step``) is pulled toward the axles' linear-tire
+    side-slip (``axle_lateral_velocity``) at ``gain`` [1/s], scaled by how linear the
+    tires are: (1 - u / linear_share)^2, 0 beyond, with u the larger axle's utilisation
+    |Fy_a| / (mu Fz_a) (``fz`` (4,) [N] wheel loads, ``mu`` [-] the friction assumed).
+    Eq. 21 alone integrates force errors open loop and drifts; the pull bounds the error
+    by the tire model's where it holds. Returns (beta [rad], vy [m/s])."""
+    vx = jnp.maximum(vx, 1.0)
+    beta_p, _ = sideslip_step(params, beta, vx, r, delta, fx, fy, dt)
+    vy_m, _ = axle_lateral_velocity(params, vx, r, delta, fy)
+    fza = jnp.stack([fz[0] + fz[1], fz[2] + fz[3]])
+    fya = jnp.stack([fy[0] + fy[1], fy[2] + fy[3]])
+    u = jnp.max(jnp.abs(fya) / jnp.maximum(mu * fza, 1.0))
+    trust = jnp.clip(1.0 - u / linear_share, 0.0, 1.0) ** 2
+    k = jnp.clip(gain * trust * dt, 0.0, 1.0)
+    beta = beta_p + k * (jnp.arctan2(vy_m, vx) - beta_p)
+    return beta, vx * jnp.tan(beta)
 
 
 def sideslip_step(params: VehicleParams, beta, vx, r, delta, fx, fy, dt):

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from conftest import N_STEPS, simulate
 
 from jax4wis import dyc, models, units, vehicle
@@ -60,13 +61,40 @@ def test_quasi_static_loads_balance_forces_and_moments():
                                np.asarray(P.fz_static), rtol=1e-6)
 
 
-def test_desired_yaw_rate_lags_the_bicycle_model_and_is_friction_bounded():
-    v, delta = units.kmh(80.0), jnp.full(4, units.deg(1.0))
+def _bicycle_steady_state(vx, delta_f, delta_r):
+    """(beta, r) of the linear two-track-as-bicycle model at constant speed, solved from its
+    force and moment balance (axle stiffness 2 C per Table I tire):
+    m vx r = Fyf + Fyr, 0 = lf Fyf - lr Fyr, Fyf = 2 Cf (delta_f - beta - lf r / vx),
+    Fyr = 2 Cr (delta_r - beta + lr r / vx)."""
+    m, lf, lr = float(P.mass), float(P.lf), float(P.lr)
+    cf, cr = 2.0 * float(P.cf), 2.0 * float(P.cr)
+    a = np.array([[cf + cr, m * vx + (cf * lf - cr * lr) / vx],
+                  [lf * cf - lr * cr, (lf**2 * cf + lr**2 * cr) / vx]])
+    b = np.array([cf * delta_f + cr * delta_r, lf * cf * delta_f - lr * cr * delta_r])
+    return np.linalg.solve(a, b)
+
+
+def test_desired_yaw_rate_lags_the_four_wheel_steer_bicycle_model_and_is_friction_bounded():
+    v = units.kmh(80.0)
+    df, dr = units.deg(1.5), units.deg(0.3)   # r_o above the mu = 0.2 bound below
+    delta = jnp.asarray([df, df, dr, dr])
     step = jax.jit(lambda r_t, mu: dyc.desired_yaw_rate(CFG, P, r_t, v, delta, mu, 0.01))
     r_t = 0.0
     for _ in range(200):
         r_t, r_des = step(r_t, 0.85)
-    np.testing.assert_allclose(float(r_t), float(models.bicycle_yaw_rate(P, v, units.deg(1.0))),
-                               rtol=1e-4)
+    np.testing.assert_allclose(float(r_t), _bicycle_steady_state(v, df, dr)[1], rtol=1e-4)
     _, r_low = step(r_t, 0.2)
     np.testing.assert_allclose(float(r_low), 0.85 * 0.2 * units.G / v, rtol=1e-6)
+
+
+def test_desired_yaw_rate_of_a_parallel_steer_is_zero_and_the_paper_form_is_front_only():
+    v, d = units.kmh(80.0), units.deg(1.0)
+    crab = jnp.full(4, d)
+    _, r_des = dyc.desired_yaw_rate(CFG, P, 0.0, v, crab, 0.85, 1.0)   # dt = 10 tau: settled
+    assert abs(float(r_des)) < 1e-9
+    r_t = 0.0
+    for _ in range(200):
+        r_t, _ = dyc.desired_yaw_rate(CFG, P, r_t, v, crab, 0.85, 0.01, rear_steer=False)
+    np.testing.assert_allclose(float(r_t), _bicycle_steady_state(v, d, 0.0)[1], rtol=1e-4)
+    with pytest.raises(ValueError, match="yaw_model"):
+        dyc.DYCConfig(yaw_model="rear")

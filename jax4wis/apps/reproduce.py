@@ -347,11 +347,14 @@ def _results(cfg, paper, noise, sweep, specs, lstm_info):
     loop = json.loads(json.dumps(dataclasses.asdict(loop_config("4wisd-dyc", "oracle", False)),
                                  default=str))
     labels = sweep_labels(specs)
-    mcfg = loop_config("4wisd-dyc", "oracle", False).mpc
+    lcfg = loop_config("4wisd-dyc", "oracle", False)
+    mcfg = lcfg.mpc
     res = {"config": {**dataclasses.asdict(cfg),
                       "mpc_weights": {k: float(v) for k, v in vars(WEIGHTS).items()},
                       "mpc_dt_pred_s": mcfg.dt_pred, "planner": PLANNER,
-                      "dyc_mu_mode": "oracle", "ekf_covariance": "paper",
+                      "dyc_mu_mode": lcfg.dyc.mu_mode, "dyc_yaw_model": lcfg.dyc.yaw_model,
+                      "sideslip": lcfg.sideslip, "sideslip_gain_per_s": lcfg.sideslip_gain,
+                      "ekf_covariance": "paper",
                       "loop": loop, "sweep_ranges": scenarios.SWEEP.to_json(),
                       "sweep_stream": SWEEP_STREAM},
            "lstm": lstm_info,
@@ -412,19 +415,23 @@ def report(res) -> str:
     lines += ["", "## Path tracking, paper scene", "",
               "| controller / estimator | max departure [m] | ratio to reference peak | "
               "min clearance [m] | collision | left road | phase area [rad^2/s] | "
-              "QP not converged |", "| --- | ---: | ---: | ---: | --- | --- | ---: | ---: |"]
+              "max side-slip error [deg] | QP not converged |",
+              "| --- | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: |"]
     for k, m in ps.items():
         if m is None:
-            lines.append(f"| {k} | non-finite | | | | | | |")
+            lines.append(f"| {k} | non-finite | | | | | | | |")
             continue
         lines.append(f"| {k} | {m['max_departure_m']:.2f} | {m['departure_ratio']:.2f} | "
                      f"{m['min_obstacle_clearance_m']:.2f} | {m['collision']} | "
                      f"{m['left_road']} | {m['phase_area_rad2_s']:.4f} | "
-                     f"{m['qp_not_converged_steps']} |")
+                     f"{_fmt(m.get('max_beta_error_deg'))} | {m['qp_not_converged_steps']} |")
     lines += [f"| paper 4WISD-DYC / EKF | {P['max_departure_m']['ekf']} | "
-              f"{P['departure_ratio']['ekf']} | | | | | |",
+              f"{P['departure_ratio']['ekf']} | | | | | | |",
               f"| paper 4WISD-DYC / LSTM | {P['max_departure_m']['lstm']} | "
-              f"{P['departure_ratio']['lstm']} | | | | | |"]
+              f"{P['departure_ratio']['lstm']} | | | | | | |"]
+    lines += ["", "Side-slip error: the largest |beta_hat - beta| before a stop; the EKF has "
+              "its own vy, the LSTM and `none` the side-slip observer "
+              "(`LoopConfig.sideslip`, docs/design.md section 4); oracle is exact."]
     if me and ml:
         agree = ml["max_departure_m"] < me["max_departure_m"]
         lines += ["", ("We agree with Section V-B that 4WISD-DYC tracks better with the LSTM "
@@ -440,17 +447,18 @@ def report(res) -> str:
     # noise
     lines += ["", "## Sensor noise (Tables V, VI; eq. 58 relative error to the noise-free run)",
               "", "| estimator | case | max departure [m] | mean rel. error Fx | "
-              "mean rel. error Fy |", "| --- | --- | ---: | ---: | ---: |"]
+              "mean rel. error Fy | max side-slip error [deg] |",
+              "| --- | --- | ---: | ---: | ---: | ---: |"]
     for est, cases in res["noise_cases"].items():
         for case, e in cases.items():
             m = e["metrics"]
             if m is None:
-                lines.append(f"| {est} | {case} | non-finite | | |")
+                lines.append(f"| {est} | {case} | non-finite | | | |")
                 continue
             rx = np.mean(list(e["relative_error_fx"].values())) if "relative_error_fx" in e else None
             ry = np.mean(list(e["relative_error_fy"].values())) if "relative_error_fy" in e else None
             lines.append(f"| {est} | {case} | {m['max_departure_m']:.2f} | {_fmt(rx, 3)} | "
-                         f"{_fmt(ry, 3)} |")
+                         f"{_fmt(ry, 3)} | {_fmt(m.get('max_beta_error_deg'))} |")
     nc = res["noise_cases"]
     if "ekf" in nc and "lstm" in nc:
         try:

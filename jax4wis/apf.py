@@ -113,20 +113,23 @@ def friction_ahead(road, x, y, vx, look_s=LOOK_S, half_track=0.9):
     return jnp.min(mu)
 
 
-def lateral_bound(scene: Scene, x, y, vx):
-    """[m/s^2] the reference's lateral-acceleration bound at (x, y): ``a_lat_max``, or
-    with a known friction map ACCEL_SHARE g ``friction_ahead``."""
+def lateral_bound(scene: Scene, x, y, vx, a_lat=None):
+    """[m/s^2] the reference's lateral-acceleration bound at (x, y): ``a_lat`` where
+    given (e.g. from a friction estimate), else ``a_lat_max``, or with a known friction
+    map ACCEL_SHARE g ``friction_ahead``."""
+    if a_lat is not None:
+        return a_lat
     if scene.plan_road is None:
         return scene.a_lat_max
     return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx)
 
 
-def turn(scene: Scene, phi, x, y, vx, dt):
+def turn(scene: Scene, phi, x, y, vx, dt, a_lat=None):
     """The planner's heading after ``dt`` [s]: ``phi`` turned toward the field's heading
     at (x, y) by at most ``a / vx * dt``, a = ``lateral_bound`` (a path along it asks at
     most a of lateral acceleration at speed vx)."""
     target = heading(scene, x, y, vx)
-    a = lateral_bound(scene, x, y, vx)
+    a = lateral_bound(scene, x, y, vx, a_lat)
     # and never toward a road edge faster than the car could still stop its lateral
     # motion before its side reaches the edge: (v sin phi)^2 <= 2 a room
     vxs = jnp.maximum(vx, 0.1)
@@ -140,9 +143,10 @@ def turn(scene: Scene, phi, x, y, vx, dt):
     return phi + jnp.clip(err, -lim, lim)
 
 
-def local_path(scene: Scene, x0, y0, vx, n: int, dt, phi0=0.0):
+def local_path(scene: Scene, x0, y0, vx, n: int, dt, phi0=0.0, a_lat=None):
     """Reference (phi, Y) over the next ``n`` steps of ``dt`` [s] from (x0, y0) (eq. 12),
-    starting at heading ``phi0`` [rad] (the planner's heading, ``turn``).
+    starting at heading ``phi0`` [rad] (the planner's heading, ``turn``); ``a_lat``
+    overrides the lateral-acceleration bound (``lateral_bound``).
 
     Each step turns the heading toward the field's (eq. 11) within the lateral
     acceleration bound (``turn``), then moves along it at the current speed.
@@ -156,7 +160,7 @@ def local_path(scene: Scene, x0, y0, vx, n: int, dt, phi0=0.0):
 
     def body(c, _):
         x, y, phi = c
-        phi = turn(scene, phi, x, y, vx, dt)
+        phi = turn(scene, phi, x, y, vx, dt, a_lat)
         x, y = x + vx * jnp.cos(phi) * dt, y + vx * jnp.sin(phi) * dt
         return (x, y, phi), (phi, y, x)
 

@@ -42,13 +42,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jax4wis import apf, dyc, ekf, models, mpc, qp, rollout, sensors, vehicle
+from jax4wis import apf, dyc, ekf, friction, models, mpc, qp, rollout, sensors, vehicle
 from jax4wis.scenarios import Scenario
 from jax4wis.params import WHEELS, PlantConfig, VehicleParams
 from jax4wis.vehicle import Command, VehicleState
 
 CONTROLLERS = ("fws", "4wis", "4wisd-dyc")
-ESTIMATORS = ("oracle", "none", "ekf", "lstm")
+ESTIMATORS = ("oracle", "none", "ekf", "ekf-mf", "lstm")
 #: what an LSTM may read in the loop: the sensor channels, then the last commands
 LOOP_CHANNELS = sensors.CHANNELS + tuple(f"steer_cmd_{w}" for w in WHEELS) + tuple(
     f"torque_cmd_{w}" for w in WHEELS)
@@ -67,7 +67,8 @@ class LoopConfig:
         "4wisd-dyc" (all four plus DYC).
       estimator: where the controllers' tire forces come from (``ESTIMATORS``).
       noise_case: sensor-noise case 0 (none), 1 or 2 of Tables V (EKF) and VI (LSTM).
-      ekf: EKF settings (``estimator="ekf"``).
+      ekf: EKF settings (``estimator="ekf"``; ``"ekf-mf"`` is the Magic-Formula peer,
+        ``ekf_config``, with the friction the DYC assumes).
       stop_off_road: freeze a run once the car's reference point is beyond a road edge
         (its outcome, ``left_road``, is then decided): the plant state is held and the
         MPC does no more QP iterations, so a lost car stops holding a batch's vmapped
@@ -81,6 +82,12 @@ class LoopConfig:
         the axles' linear-tire side-slip while the tires are in their linear range, with
         the friction the DYC assumes) or "integrate" (the paper's eq. 21-22, open loop).
       sideslip_gain: [1/s] the observer's pull at fully linear tires.
+      friction: the friction estimate's settings (``friction.py``), run when
+        ``dyc.mu_mode == "estimated"``; its value then also feeds the side-slip observer
+        and ``ekf-mf``.
+      plan_friction: the friction the APF planner turns with: "scene" (the scenario's
+        planner, ``scenarios.PLANNER_MU``) or "estimated" (the estimate at the car, no
+        look-ahead; needs ``dyc.mu_mode == "estimated"``).
     """
 
     controller: str = "4wisd-dyc"
@@ -96,6 +103,8 @@ class LoopConfig:
     stop_off_road: bool = False
     sideslip: str = "observer"
     sideslip_gain: float = 2.0
+    friction: friction.FrictionConfig = friction.FrictionConfig()
+    plan_friction: str = "scene"
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -104,6 +113,11 @@ class LoopConfig:
             raise ValueError(f"estimator: one of {ESTIMATORS}, got {self.estimator!r}")
         if self.noise_case not in (0, 1, 2):
             raise ValueError(f"noise_case: 0, 1 or 2, got {self.noise_case!r}")
+        if self.plan_friction not in ("scene", "estimated"):
+            raise ValueError(f"plan_friction: 'scene' or 'estimated', got {self.plan_friction!r}")
+        if self.plan_friction == "estimated" and self.dyc.mu_mode != "estimated":
+            raise ValueError("plan_friction='estimated' needs dyc.mu_mode='estimated' (the "
+                             "estimate runs only then)")
         if self.sideslip not in SIDESLIP:
             raise ValueError(f"sideslip: one of {SIDESLIP}, got {self.sideslip!r}")
         if not self.sideslip_gain >= 0:
@@ -111,6 +125,14 @@ class LoopConfig:
         if abs(self.plant.control_dt - self.mpc.dt) > 1e-12:
             raise ValueError(f"mpc.dt {self.mpc.dt} must equal the control period "
                              f"{self.plant.control_dt}")
+
+    @property
+    def ekf_config(self) -> ekf.EKFConfig:
+        """The filter this estimator runs: ``self.ekf``, except that ``ekf-mf`` with a
+        linear-tire ``self.ekf`` (the default) runs ``ekf.EKFConfig.magic()``."""
+        if self.estimator == "ekf-mf" and self.ekf.tire == "linear":
+            return ekf.EKFConfig.magic()
+        return self.ekf
 
     @property
     def mpc_config(self) -> mpc.MPCConfig:
@@ -129,11 +151,12 @@ class Carry(NamedTuple):
     beta_hat: jax.Array   # [rad] side-slip estimate (``none``, ``lstm``: ``LoopConfig.sideslip``)
     torque_prev: jax.Array  # (4,) [N m] torque command of the last step
     k: jax.Array          # control-step counter (keys the sensor noise)
-    ekf: object           # ekf.State for ``estimator="ekf"``, else ()
+    ekf: object           # ekf.State for ``estimator`` "ekf" or "ekf-mf", else ()
     lstm: object          # the LSTM carry for ``estimator="lstm"``, else ()
     off_road: jax.Array   # bool, the run was frozen (``LoopConfig.stop_off_road``)
     y_plan: jax.Array     # [m] the planned path's Y at the car's X
     phi_plan: jax.Array   # [rad] and its heading (``apf.turn``)
+    mu_hat: jax.Array     # [-] friction estimate (``friction.step``; nominal unless estimated)
 
 
 class Log(NamedTuple):
@@ -161,6 +184,7 @@ class Log(NamedTuple):
     fx_hat: jax.Array     # (4,) [N] estimated
     fy_hat: jax.Array
     mu: jax.Array         # (4,) friction under the tires
+    mu_hat: jax.Array     # [-] friction estimate (``friction.step``; nominal unless estimated)
     meas_skipped: jax.Array  # EKF steps so far with a non-finite measurement skipped
     off_road: jax.Array   # bool, frozen off the road (``LoopConfig.stop_off_road``)
 
@@ -192,20 +216,21 @@ def init(params: VehicleParams, scen: Scenario, cfg: LoopConfig, lstm_est=None) 
                        iterations=jnp.asarray(0, jnp.int32),
                        unconstrained=jnp.asarray(True))
     est_ekf, est_lstm = (), ()
-    if cfg.estimator == "ekf":
+    if cfg.estimator in ("ekf", "ekf-mf"):
         # initialised from the noise-free start (the car starts at a known cruise); the
         # first step then predicts dt from it and updates with the first (noisy) reading
         zero4 = jnp.zeros(4, s0.vx.dtype)
         out0 = vehicle.outputs(params, scen.road, s0, Command(zero4, zero4))
         y0 = ekf.measurement_vector(sensors.measure(s0, out0))
-        est_ekf = ekf.init(params, cfg.ekf, y0, jnp.concatenate([s0.delta, s0.torque]))
+        est_ekf = ekf.init(params, cfg.ekf_config, y0, jnp.concatenate([s0.delta, s0.torque]))
     elif cfg.estimator == "lstm":
         from jax4wis import lstm
         est_lstm = lstm.init_carry(lstm_est)
     c = Carry(plant=s0, u_prev=jnp.zeros(4, s0.vx.dtype), warm=warm, r_t=z, integ=z,
               beta_hat=z, torque_prev=jnp.zeros(4, s0.vx.dtype),
               k=jnp.zeros((), jnp.int32), ekf=est_ekf, lstm=est_lstm,
-              off_road=jnp.zeros((), bool), y_plan=s0.y, phi_plan=s0.psi)
+              off_road=jnp.zeros((), bool), y_plan=s0.y, phi_plan=s0.psi,
+              mu_hat=jnp.asarray(cfg.friction.mu_nominal, s0.vx.dtype))
     return _on_scenario_axes(c, scen.speed)
 
 
@@ -237,22 +262,21 @@ def _readings(key, cfg: LoopConfig, gain, consumer, s, out):
     return sensors.add_noise(key, m, std)
 
 
-def _friction(params, cfg: LoopConfig, out, fx_hat, fy_hat):
-    """(mu the DYC's bound and the side-slip observer assume, quasi-static loads (4,))."""
+def _friction(params, cfg: LoopConfig, out, mu_hat):
+    """(mu the DYC, the planner, the side-slip observer and ``ekf-mf`` assume, by
+    ``cfg.dyc.mu_mode``; quasi-static loads (4,))."""
     fz_qs = models.quasi_static_loads(params, out.ax, out.ay)
-    util = jnp.max(jnp.sqrt(fx_hat**2 + fy_hat**2) / jnp.maximum(fz_qs, 1.0))
-    mu = dyc.friction_for_bound(cfg.dyc, jnp.mean(out.mu), jnp.clip(util, 0.1, 1.2))
-    return mu, fz_qs
+    return dyc.friction_for_bound(cfg.dyc, jnp.mean(out.mu), mu_hat), fz_qs
 
 
-def _sideslip(params, cfg: LoopConfig, beta_hat, s, out, fx, fy):
+def _sideslip(params, cfg: LoopConfig, c: Carry, s, out, fx, fy):
     """(beta, vy) from the estimated forces, by ``cfg.sideslip``."""
     dt = cfg.plant.control_dt
     if cfg.sideslip == "integrate":
-        return models.sideslip_step(params, beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
-    mu, fz_qs = _friction(params, cfg, out, fx, fy)
-    return models.sideslip_observer_step(params, beta_hat, s.vx, s.r, s.delta, fx, fy, fz_qs,
-                                         mu, dt, cfg.sideslip_gain)
+        return models.sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
+    mu, fz_qs = _friction(params, cfg, out, c.mu_hat)
+    return models.sideslip_observer_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy,
+                                         fz_qs, mu, dt, cfg.sideslip_gain)
 
 
 def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
@@ -261,9 +285,11 @@ def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
     if cfg.estimator == "oracle":
         beta = jnp.arctan2(s.vy, jnp.maximum(s.vx, 1.0))
         return out.fx, out.fy, beta, s.vy, c.ekf, c.lstm
-    if cfg.estimator == "ekf":
+    if cfg.estimator in ("ekf", "ekf-mf"):
         y = ekf.measurement_vector(_readings(key, cfg, gain, "ekf", s, out))
-        st = ekf.step(params, cfg.ekf, c.ekf, y, jnp.concatenate([s.delta, s.torque]), dt)
+        mu = _friction(params, cfg, out, c.mu_hat)[0]
+        st = ekf.step(params, cfg.ekf_config, c.ekf, y, jnp.concatenate([s.delta, s.torque]),
+                      dt, mu)
         fx, fy = ekf.forces(st)
         vx_hat = jnp.maximum(st.x[0], 1.0)
         return fx, fy, jnp.arctan2(st.x[1], vx_hat), st.x[1], st, c.lstm
@@ -274,7 +300,7 @@ def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
         idx = [LOOP_CHANNELS.index(ch) for ch in lstm_est.config.input_channels]
         carry, y = lstm.step(lstm_est, c.lstm, avail[jnp.asarray(idx)])
         fx, fy = y[:4], y[4:8]
-        beta, vy = _sideslip(params, cfg, c.beta_hat, s, out, fx, fy)
+        beta, vy = _sideslip(params, cfg, c, s, out, fx, fy)
         return fx, fy, beta, vy, c.ekf, carry
     # "none": linear-tire guess driven by the known motor torques
     vx = jnp.maximum(s.vx, 1.0)
@@ -298,10 +324,19 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
     fx_hat, fy_hat, beta_hat, vy_hat, est_ekf, est_lstm = _estimate(
         params, cfg, c, s, out, key, scen.noise_gain, lstm_est)
 
+    if cfg.dyc.mu_mode == "estimated":
+        fz_qs = models.quasi_static_loads(params, out.ax, out.ay)
+        mu_hat = friction.step(cfg.friction, params, c.mu_hat, s.vx, vy_hat, s.r, s.delta,
+                               fx_hat, fy_hat, fz_qs, dt)
+    else:
+        mu_hat = c.mu_hat
+    # the planner: the scene's friction, or the estimate at the car (no look-ahead)
+    a_plan = (apf.ACCEL_SHARE * apf.G * mu_hat if cfg.plan_friction == "estimated"
+              else None)
     mcfg = cfg.mpc_config
     phi_r, y_r, _ = apf.local_path(scen.scene, s.x, s.y, s.vx, mcfg.n_pred, mcfg.dt_pred,
-                                   c.phi_plan)
-    phi_plan = apf.turn(scen.scene, c.phi_plan, s.x, c.y_plan, s.vx, dt)
+                                   c.phi_plan, a_plan)
+    phi_plan = apf.turn(scen.scene, c.phi_plan, s.x, c.y_plan, s.vx, dt, a_plan)
     ref = jnp.stack([phi_r, y_r], axis=1).reshape(-1)
     x0 = jnp.stack([s.vx, vy_hat, s.r, s.psi, s.y])
     active = ~c.off_road if cfg.stop_off_road else None
@@ -309,7 +344,7 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
                                    active)
 
     if cfg.controller == "4wisd-dyc":
-        mu, fz_qs = _friction(params, cfg, out, fx_hat, fy_hat)
+        mu, fz_qs = _friction(params, cfg, out, mu_hat)
         g = dyc.DYCGains() if gains is None else gains
         r_t, r_des = dyc.desired_yaw_rate(g, params, c.r_t, s.vx, u, mu, dt,
                                            rear_steer=cfg.dyc.yaw_model == "4ws")
@@ -336,13 +371,14 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
               delta=s_next.delta, torque=s_next.torque, steer_cmd=u, torque_cmd=torque,
               r_des=r_des, mz=mz, y_ref=y_r[0], phi_ref=phi_r[0], qp_status=res.status,
               qp_iterations=res.iterations, soft_active=soft_active, fx=out.fx, fy=out.fy,
-              fx_hat=fx_hat, fy_hat=fy_hat, mu=out.mu,
-              meas_skipped=est_ekf.skipped if cfg.estimator == "ekf" else jnp.zeros((), jnp.int32),
+              fx_hat=fx_hat, fy_hat=fy_hat, mu=out.mu, mu_hat=mu_hat,
+              meas_skipped=(est_ekf.skipped if cfg.estimator in ("ekf", "ekf-mf")
+                            else jnp.zeros((), jnp.int32)),
               off_road=c.off_road)
     carry = Carry(plant=s_next, u_prev=u, warm=mpc.shift(mcfg, res), r_t=r_t, integ=integ,
                   beta_hat=beta_hat, torque_prev=torque, k=c.k + 1, ekf=est_ekf, lstm=est_lstm,
                   off_road=off_road, y_plan=c.y_plan + (s_next.x - s.x) * jnp.tan(phi_plan),
-                  phi_plan=phi_plan)
+                  phi_plan=phi_plan, mu_hat=mu_hat)
     return carry, log
 
 

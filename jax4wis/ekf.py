@@ -18,6 +18,10 @@ with body forces Fxb_i = Fx_i cos d_i - Fy_i sin d_i, Fyb_i = Fx_i sin d_i + Fy_
     dFy_i/dt = (vx / sigma) (C_i alpha_i - Fy_i),  alpha_i = d_i - (vy + x_i r) / vx
                                                   (f12-f15, linear-tire target)
 
+``EKFConfig.magic()`` is a peer of the paper's filter: f12-f15 relax toward the Magic
+Formula (``tire.forces`` at the filter's combined slips, quasi-static loads and a friction
+given to ``step``) instead of the linear tire.
+
 Where we depart from the print, and why:
 - f3: moment arms from the wheel positions (docs/design.md section 1). The printed
   ``-0.5 t_w (-x8 cos u1 + ...)`` gives a left-wheel drive force a positive yaw moment,
@@ -47,8 +51,8 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jax4wis import models
-from jax4wis.params import VehicleParams
+from jax4wis import models, tire
+from jax4wis.params import MU_NOMINAL, VehicleParams
 
 N_X, N_Y, N_U = 15, 9, 8
 #: the paper's Q* (15 states, one of the printed five 1s dropped) and R*
@@ -71,6 +75,9 @@ class EKFConfig:
       sigma: [m] relaxation length of the lateral-force lag (the paper's sigma; our tire's
         lateral relaxation length).
       v_min: [m/s] speed floor in the slip angles and the lag rate.
+      tire: the lateral-force target: "linear" (C_i alpha_i, the paper's) or "magic"
+        (the Magic Formula of ``tire.forces`` at the filter's slips, the quasi-static
+        loads and the friction passed to ``step``; ``EKFConfig.magic``).
     """
 
     q_diag: tuple = PAPER_Q
@@ -78,6 +85,19 @@ class EKFConfig:
     p0_diag: tuple = (10.0, 1.0, 1.0, 4.0, 4.0, 4.0, 4.0) + (1e6,) * 8
     sigma: float = 0.4
     v_min: float = 1.0
+    tire: str = "linear"
+
+    @classmethod
+    def magic(cls, fy_q=PAPER_Q[-1], **kw) -> "EKFConfig":
+        """The model-based peer of the paper's filter: the Magic Formula lateral target
+        (combined slip, the plant's tire parameters, the friction the loop assumes), the
+        printed Q and R otherwise; ``fy_q`` [N^2 per step] replaces the process noise on
+        each Fy. Fy relaxes toward its target at v / sigma (about 40 % per 10 ms step at
+        60 km/h), so the process noise hardly matters: on 3 s of steady cornering with
+        the friction assumed 0.85 on a 0.5 road, fy_q from 1e-3 to 1e6 N^2 moves the
+        mean Fy error by a few per cent (docs/estimators.md)."""
+        q = PAPER_Q[:11] + (float(fy_q),) * 4
+        return cls(q_diag=q, tire="magic", **kw)
 
     @classmethod
     def matched(cls, **kw) -> "EKFConfig":
@@ -103,6 +123,8 @@ class EKFConfig:
             object.__setattr__(self, name, tuple(float(x) for x in v))
         if not all(x > 0 for x in self.r_diag):
             raise ValueError(f"r_diag: variances must be > 0, got {self.r_diag}")
+        if self.tire not in ("linear", "magic"):
+            raise ValueError(f"tire: 'linear' or 'magic', got {self.tire!r}")
         if not (self.sigma > 0 and self.v_min > 0):
             raise ValueError(f"sigma and v_min must be > 0, got {self.sigma}, {self.v_min}")
 
@@ -145,8 +167,25 @@ def update(h: Callable, x, p, u, y, r_diag):
 
 
 # ---------------------------------------------------------------- vehicle model
-def derivative(params: VehicleParams, cfg: EKFConfig, x, u, fz):
-    """dx/dt (15,) of the EKF model; ``fz`` (4,) [N] loads for the rolling resistance."""
+def magic_lateral_forces(params: VehicleParams, delta, vx, vy, r, omega, fz, mu):
+    """(4,) [N] Magic Formula lateral forces (``tire.forces``, combined slip) at the
+    steady-state slips of the body motion: contact-point velocity (v_cx, v_cy) in each
+    wheel frame, alpha = -v_cy / v, kappa = (omega R_e - v_cx) / v with
+    v = sqrt(v_cx^2 + v_low^2) (the plant's lagged slips at rest, ``tire.slip_rates``)."""
+    vbx = vx - r * params.wheel_y
+    vby = vy + r * params.wheel_x
+    c, s = jnp.cos(delta), jnp.sin(delta)
+    v_cx, v_cy = c * vbx + s * vby, -s * vbx + c * vby
+    tp = params.tire
+    v = jnp.sqrt(v_cx * v_cx + tp.v_low * tp.v_low)
+    _, fy = tire.forces(tp, -v_cy / v, (omega * params.r_eff - v_cx) / v, fz, mu)
+    return fy
+
+
+def derivative(params: VehicleParams, cfg: EKFConfig, x, u, fz, mu=None):
+    """dx/dt (15,) of the EKF model; ``fz`` (4,) [N] quasi-static loads (rolling
+    resistance, and the Magic Formula's load), ``mu`` [-] the friction the
+    ``tire="magic"`` target assumes (default the nominal)."""
     vx, vy, r = x[0], x[1], x[2]
     fx, fy = x[7:11], x[11:15]
     delta, torque = u[:4], u[4:]
@@ -156,7 +195,11 @@ def derivative(params: VehicleParams, cfg: EKFConfig, x, u, fz):
     dvy = jnp.sum(fyb) / params.mass - vx * r
     dr = jnp.sum(params.wheel_x * fyb - params.wheel_y * fxb) / params.iz
     domega = (torque - params.r_eff * fx - params.f_rr * fz * params.r_eff) / params.iw
-    fy_target = models.linear_lateral_forces(params, delta, v, vy, r)
+    if cfg.tire == "magic":
+        mu = MU_NOMINAL if mu is None else mu
+        fy_target = magic_lateral_forces(params, delta, v, vy, r, x[3:7], fz, mu)
+    else:
+        fy_target = models.linear_lateral_forces(params, delta, v, vy, r)
     dfy = v / cfg.sigma * (fy_target - fy)
     return jnp.concatenate([jnp.stack([dvx, dvy, dr]), domega, jnp.zeros(4, x.dtype), dfy])
 
@@ -185,10 +228,11 @@ def init(params: VehicleParams, cfg: EKFConfig, y0, u0=None) -> State:
                  skipped=jnp.zeros((), jnp.int32) + z.astype(jnp.int32))
 
 
-def step(params: VehicleParams, cfg: EKFConfig, st: State, y, u, dt) -> State:
+def step(params: VehicleParams, cfg: EKFConfig, st: State, y, u, dt, mu=None) -> State:
     """One filter step: predict over ``dt`` with the input held since the last step
     (``st.u``), then update with measurement ``y`` (9,) taken with input ``u`` (8,)
-    applied now; ``u`` is held for the next prediction.
+    applied now; ``u`` is held for the next prediction. ``mu``: the friction of the
+    ``tire="magic"`` target (default the nominal).
 
     Loads for the rolling resistance come from the measured ax, ay (static loads when
     they are not finite). A non-finite input is replaced by the previous one.
@@ -201,7 +245,7 @@ def step(params: VehicleParams, cfg: EKFConfig, st: State, y, u, dt) -> State:
     fz = models.quasi_static_loads(params, ax, ay)
 
     def fd(x, uu):
-        return x + dt * derivative(params, cfg, x, uu, fz)
+        return x + dt * derivative(params, cfg, x, uu, fz, mu)
 
     x, p = predict(fd, st.x, st.p, st.u, jnp.diag(jnp.asarray(cfg.q_diag, dtype)))
     x_u, p_u, n_bad = update(lambda xx, uu: measurement(params, xx, uu), x, p, u, y,
@@ -216,14 +260,15 @@ def forces(st: State):
     return st.x[..., 7:11], st.x[..., 11:15]
 
 
-def run(params: VehicleParams, cfg: EKFConfig, ys, us, dt):
+def run(params: VehicleParams, cfg: EKFConfig, ys, us, dt, mu=None):
     """Filter a whole record: ``ys`` (T, 9) measurements, ``us`` (T, 8) inputs applied at
-    each sample (actual steer [rad], torque [N m]). Initialised from the first sample.
+    each sample (actual steer [rad], torque [N m]), ``mu`` the friction of a
+    ``tire="magic"`` filter (default the nominal). Initialised from the first sample.
     Returns (final State, estimated states (T, 15))."""
     st0 = init(params, cfg, ys[0], us[0])
 
     def body(st, yu):
-        st = step(params, cfg, st, yu[0], yu[1], dt)
+        st = step(params, cfg, st, yu[0], yu[1], dt, mu)
         return st, st.x
 
     st, xs = jax.lax.scan(body, st0, (ys[1:], us[1:]))

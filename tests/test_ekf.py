@@ -152,3 +152,42 @@ def test_bad_config_is_refused():
         ekf.EKFConfig(r_diag=(1.0,) * 8 + (0.0,))
     with pytest.raises(ValueError, match="finite"):
         ekf.EKFConfig(p0_diag=(1.0,) * 14 + (float("nan"),))
+    with pytest.raises(ValueError, match="tire"):
+        ekf.EKFConfig(tire="brush")
+
+
+def test_magic_target_is_the_plants_force_at_its_settled_slips(params):
+    """Steady cornering: the plant's lagged slips have settled, so the Magic Formula at
+    the steady-state slips of the body motion (contact-point velocities) is the force the
+    plant's tires make, given the plant's own loads."""
+    road = RoadParams.uniform(0.85)
+    s0 = vehicle.initial_state(params, 80 / 3.6)
+    _, (s, out) = simulate(params, road, s0, hold(np.deg2rad(2.0) * np.array([1, 1, 0, 0]),
+                                                   150.0, 300))
+    k = 299
+    fy = ekf.magic_lateral_forces(params, s.delta[k], s.vx[k], s.vy[k], s.r[k], s.omega[k],
+                                  out.fz[k], 0.85)
+    np.testing.assert_allclose(np.asarray(fy), np.asarray(out.fy[k]), rtol=0.02, atol=5.0)
+
+
+def test_the_magic_formula_peer_splits_the_lateral_force_better_at_large_slip(params):
+    """4 deg of front steer on a 0.5 road, 3 s: front slips well past the linear range.
+    The paper's linear-tire EKF puts Fy where C alpha says (axle totals pulled by ay, the
+    split not); the Magic-Formula peer, given the road's friction, models saturation and
+    load transfer, so its single-wheel Fy must be closer to the plant's."""
+    mu = 0.5
+    road = RoadParams.uniform(mu)
+    s0 = vehicle.initial_state(params, 60 / 3.6)
+    _, (s, out) = simulate(params, road, s0, hold(np.deg2rad(4.0) * np.array([1, 1, 0, 0]),
+                                                   100.0, 300))
+    y = ekf.measurement_vector(sensors.measure(s, out))
+    u = jnp.concatenate([s.delta, s.torque], -1)
+    late = slice(150, 300)
+    err = {}
+    for name, cfg in (("linear", ekf.EKFConfig()), ("magic", ekf.EKFConfig.magic())):
+        run = jax.jit(lambda ys, us, cfg=cfg: ekf.run(params, cfg, ys, us, 0.01, mu))
+        _, xs = run(y, u)
+        xs = np.asarray(xs)
+        assert np.isfinite(xs).all()
+        err[name] = np.abs(xs[late, 11:15] - np.asarray(out.fy)[late]).mean(0)
+    assert err["magic"].mean() < 0.5 * err["linear"].mean(), err

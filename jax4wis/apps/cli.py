@@ -212,10 +212,12 @@ def _build_parser():
                        "figures. With --scenarios N, a batch of random scenarios in one "
                        "compiled, vmapped program.")
     c.add_argument("--controller", choices=("fws", "4wis", "4wisd-dyc"), default="4wisd-dyc")
-    c.add_argument("--estimator", choices=("oracle", "none", "ekf", "lstm"), default="oracle",
+    c.add_argument("--estimator", choices=("oracle", "none", "ekf", "ekf-mf", "lstm"),
+                   default="oracle",
                    help="tire-force source: oracle (the plant's true forces), none (linear-tire "
-                   "guess), ekf (15-state EKF on 9 measurements), lstm (network on the IMU "
-                   "signals; --lstm)")
+                   "guess), ekf (the paper's 15-state EKF on 9 measurements, linear tire), "
+                   "ekf-mf (the same filter with a Magic Formula tire at the friction of "
+                   "--mu-mode), lstm (network on the IMU signals; --lstm)")
     c.add_argument("--lstm", default=None, metavar="DIR",
                    help="trained LSTM folder (from `jax4wis train`, its best/ folder or the "
                    "run folder); default: the weights shipped in the package")
@@ -233,9 +235,10 @@ def _build_parser():
     c.add_argument("--mu-mode", choices=("nominal", "estimated", "oracle"), default="oracle",
                    help="friction the DYC's yaw-rate bound and the APF planner use: oracle "
                    "(the true one: under the tires for the DYC, the map 1 s ahead for the "
-                   "planner; the default, as reproduce's), nominal (0.85) or estimated (DYC "
-                   "only; the planner then assumes 0.85). The reference asks at most 0.8 of "
-                   "that friction as lateral acceleration")
+                   "planner; the default, as reproduce's), nominal (0.85) or estimated (from "
+                   "the estimated forces, loads and slips, jax4wis.friction; the planner then "
+                   "uses the estimate at the car). The reference asks at most 0.8 of that "
+                   "friction as lateral acceleration")
     c.add_argument("--keep-running-off-road", action="store_true",
                    help="go on simulating a car that has left the road (by default, as in "
                    "reproduce, a run is frozen there: its outcome is decided)")
@@ -598,6 +601,7 @@ def simulate_config(a):
     cfg = dataclasses.replace(
         cfg, noise_case=a.noise_case, stop_off_road=not a.keep_running_off_road,
         dyc=dataclasses.replace(cfg.dyc, mu_mode=a.mu_mode),
+        plan_friction="estimated" if a.mu_mode == "estimated" else "scene",
         ekf=ekf.EKFConfig() if a.ekf_covariance == "paper" else ekf.EKFConfig.matched())
     return weights, cfg
 

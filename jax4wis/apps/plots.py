@@ -186,7 +186,8 @@ def reproduce_figures(traj, res, out_dir):
     scen = scenarios.paper_scenario(planner=res.get("config", {}).get("planner", "nominal"))
     x_ref, y_ref = metrics.reference_path(scen.scene, float(scen.speed), 12.0)
     gs = {k: _g(v) for k, v in traj.items()}
-    for est, name in (("ekf", "fig08_ekf_forces.png"), ("lstm", "fig09_lstm_forces.png")):
+    for est, name in (("ekf", "fig08_ekf_forces.png"), ("ekf-mf", "fig08b_ekf_mf_forces.png"),
+                      ("lstm", "fig09_lstm_forces.png")):
         if f"4wisd-dyc/{est}" in gs:
             forces(gs[f"4wisd-dyc/{est}"], out_dir, est, name)
     pair = [e for e in ("ekf", "lstm") if f"4wisd-dyc/{e}" in gs]

@@ -6,7 +6,7 @@ Steps (each a batched, compiled run):
    (``loopdata``) and ``training.train`` on it;
 2. the paper's scene (docs/design.md section 7: 80 km/h, 10 s, mu 0.85 -> 0.2 -> 0.85, obstacle
    avoided by the APF) for every controller x estimator;
-3. the sensor-noise cases 1 and 2 (Tables V and VI) for the EKF and the LSTM, 4wisd-dyc;
+3. the sensor-noise cases 1 and 2 (Tables V and VI) for the EKFs and the LSTM, 4wisd-dyc;
 4. a sweep of random scenes (``scenarios.SWEEP``: speed 40-120 km/h, obstacle 30-100 m,
    a low-mu patch 0.1-0.85 before, over or after it, a quarter split-mu, noise seed) per
    estimator with 4wisd-dyc, and with 4wis and fws for oracle forces; each scene carries
@@ -26,7 +26,9 @@ paper's MPC weights (Q = 1, R = 1000) with a 0.05 s prediction step and the toe 
 (``mpc.MPCConfig``, ``mpc.MPCWeights``); the APF reference planned for the scene's speed
 and its true friction map (``scenarios.scene_for``, ``PLANNER``); the DYC's friction bound uses the true mu
 (``mu_mode="oracle"``), so the estimators differ only in the forces and side-slip they
-supply; the EKF with the printed covariances.
+supply; the EKF with the printed covariances, and beside it its peer ``ekf-mf`` (the same
+filter with the plant's Magic Formula tire at the DYC's friction, ``ekf.EKFConfig.magic``);
+side-slip for the LSTM and ``none`` from the observer (``LoopConfig.sideslip``).
 """
 
 from __future__ import annotations
@@ -44,7 +46,9 @@ import numpy as np
 from jax4wis import closed_loop, dyc, feasibility, metrics, mpc, scenarios, sharding, units
 from jax4wis.params import WHEELS, VehicleParams
 
-ESTIMATORS = ("none", "ekf", "lstm", "oracle")
+ESTIMATORS = ("none", "ekf", "ekf-mf", "lstm", "oracle")
+#: the estimators that get sensor noise (the paper's two, and the EKF's peer)
+NOISY = ("ekf", "ekf-mf", "lstm")
 #: the paper's numbers we set ours beside (Section V)
 PAPER = {
     "table_iii_rmse_N": {
@@ -269,7 +273,7 @@ def _run(out_dir, cfg, progress, log, write):
                     sweep[f"{ctrl}/{est}"] = [_metrics(_take(lg, 1 + i), scens[1 + i],
                                                        cfg.seconds) for i in range(len(specs))]
             else:
-                noisy = est in ("ekf", "lstm")
+                noisy = est in NOISY
                 gains = [0.0, 1.0, float(np.sqrt(2.0))] if noisy else [0.0]
                 scens = [paper_scene(cfg.seed, gn) for gn in gains]
                 scens += [_scenario(sp, 1.0 if noisy else 0.0) for sp in specs]
@@ -395,7 +399,7 @@ def report(res) -> str:
               "| estimator | " + " | ".join(f"Fx {w}" for w in WHEELS) + " | "
               + " | ".join(f"Fy {w}" for w in WHEELS) + " |",
               "| --- |" + " ---: |" * 8]
-    for est in ("ekf", "lstm", "none", "oracle"):
+    for est in ("ekf", "ekf-mf", "lstm", "none", "oracle"):
         m = ps.get(f"4wisd-dyc/{est}")
         if m is not None:
             vals = [m["rmse_fx_N"][w] for w in WHEELS] + [m["rmse_fy_N"][w] for w in WHEELS]
@@ -411,6 +415,13 @@ def report(res) -> str:
         wins = sum(ml[k][w] < me[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
         lines += ["", f"LSTM below EKF in {wins} of 8 channels (paper: 6 of 8, all but Fx FR "
                   "and Fx RR)."]
+    mp = ps.get("4wisd-dyc/ekf-mf")
+    if mp and ml:
+        wins = sum(ml[k][w] < mp[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
+        fy_l, fy_p = (np.mean(list(m["rmse_fy_N"].values())) for m in (ml, mp))
+        lines += ["", f"Against the EKF's peer with a Magic Formula tire (`ekf-mf`, the "
+                  f"plant's tire at the friction the DYC is given): LSTM below it in {wins} "
+                  f"of 8 channels; mean Fy RMSE {fy_l:.0f} N (LSTM) against {fy_p:.0f} N."]
     # departures
     lines += ["", "## Path tracking, paper scene", "",
               "| controller / estimator | max departure [m] | ratio to reference peak | "
@@ -473,8 +484,8 @@ def report(res) -> str:
             pass
     # sweep
     lines += ["", "## Monte Carlo sweep (speed 40-120 km/h, obstacle 30-100 m, low-mu patch "
-              "0.1-0.85 before, over or after it, a quarter split-mu; case-1 noise for EKF "
-              "and LSTM)", "",
+              "0.1-0.85 before, over or after it, a quarter split-mu; case-1 noise for the "
+              "EKFs and the LSTM)", "",
               "A scene is feasible when a point mass at the friction limit of the road ahead, "
               "at constant speed, can reach the passing offset (0.3 m margin) before the "
               "obstacle without leaving the road (controller-free, jax4wis/feasibility.py). "

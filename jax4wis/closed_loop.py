@@ -307,7 +307,7 @@ def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
     vy_hat = vx * jnp.tan(c.beta_hat)
     fx = s.torque / params.r_eff
     fy = models.linear_lateral_forces(params, s.delta, vx, vy_hat, s.r)
-    beta, vy = _sideslip(params, cfg, c.beta_hat, s, out, fx, fy)
+    beta, vy = _sideslip(params, cfg, c, s, out, fx, fy)
     return fx, fy, beta, vy, c.ekf, c.lstm
 
 

@@ -31,3 +31,22 @@ def test_mpc_weights_refuses_bad_input(tmp_path, args):
     with pytest.raises(SystemExit) as e:
         _load("mpc_weights").main(["--out", str(tmp_path), *args])
     assert e.value.code == 2
+
+
+def test_estimator_options_writes_table_and_json(tmp_path):
+    names = ["lstm/integrate", "oracle/mu-estimated"]
+    _load("estimator_options").main(["--out", str(tmp_path), "--seconds", "0.3", "--scenes",
+                                     "2", "--settings", *names])
+    d = json.loads((tmp_path / "estimator-options.json").read_text())
+    assert list(d["summary"]) == names and all(len(d["runs"][n]) == 3 for n in names)
+    assert d["settings"]["oracle/mu-estimated"]["mu_mode"] == "estimated"
+    table = (tmp_path / "estimator-options.md").read_text()
+    assert all(f"| {n} |" in table for n in names)
+
+
+@pytest.mark.parametrize("args", [["--seconds", "0"], ["--scenes", "-1"],
+                                  ["--settings", "lstm/kalman"]])
+def test_estimator_options_refuses_bad_input(tmp_path, args):
+    with pytest.raises(SystemExit) as e:
+        _load("estimator_options").main(["--out", str(tmp_path), *args])
+    assert e.value.code == 2

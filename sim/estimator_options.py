@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import closed_loop, dyc, feasibility, lstm, metrics, mpc, scenarios, units
+from jax4wis import closed_loop, dyc, feasibility, lstm, metrics, mpc, scenarios
 from jax4wis.params import VehicleParams
 
 #: name -> (estimator, side-slip, DYC friction mode, planner, noise case)
@@ -53,13 +53,16 @@ def loop_config(name) -> closed_loop.LoopConfig:
         plan_friction="estimated" if mu == "estimated" else "scene")
 
 
-def _row(log, scen, speed, params, dt, seconds):
+def _row(log, scen, speed, params, dt, seconds, mu_mode):
+    """Metrics, and the mean |assumed - true friction| on the low-mu road (the assumed one
+    is the estimate or the nominal; none with the oracle friction, which is exact)."""
     m = metrics.compute(log, scen.scene, speed, params, dt, seconds)
     live = np.asarray(log.off_road) == 0
     mu, mu_hat = np.asarray(log.mu, np.float64).mean(-1), np.asarray(log.mu_hat, np.float64)
     low = live & (mu < 0.8)
-    return {**m, "mean_abs_mu_error_on_low_mu": (float(np.mean(np.abs(mu_hat - mu)[low]))
-                                                  if low.any() else None)}
+    err = (float(np.mean(np.abs(mu_hat - mu)[low]))
+           if low.any() and mu_mode != "oracle" else None)
+    return {**m, "mean_abs_mu_error_on_low_mu": err}
 
 
 def _summary(rows):
@@ -81,12 +84,12 @@ def markdown(res) -> str:
     lines = ["| setting | paper: max departure [m] | paper: collision / left road | "
              "paper: max side-slip error [deg] | feasible random scenes | on road, no "
              "collision | median max departure [m] | median max side-slip error [deg] | "
-             "median mean Fy RMSE [N] | median mu error on the low-mu road |",
+             "median mean Fy RMSE [N] | median friction error on the low-mu road |",
              "| --- | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     f = lambda v, nd=2: "n/a" if v is None else f"{v:.{nd}f}"  # noqa: E731
     for name, s in res["summary"].items():
         p, r = s["paper"], s["random_feasible"]
-        rr = ([r["scenes"], f(r["on_road_no_collision"]), f(r["median_max_departure_m"]),
+        rr = ([r["scenes"], f(r["on_road_no_collision"], 3), f(r["median_max_departure_m"]),
                f(r["median_max_beta_error_deg"]), f(r["median_rmse_fy_N"], 0),
                f(r["median_mu_error_on_low_mu"])] if r else ["0"] + [""] * 5)
         lines.append(f"| {name} | {p['max_departure_m']:.2f} | {p['collision']} / "
@@ -136,7 +139,8 @@ def main(argv=None):
         rows = []
         for i, sc in enumerate(scens):
             log = jax.tree.map(lambda v, i=i: v[i], logs)
-            r = _row(log, sc, float(sc.speed), params, cfg.plant.control_dt, a.seconds)
+            r = _row(log, sc, float(sc.speed), params, cfg.plant.control_dt, a.seconds,
+                     cfg.dyc.mu_mode)
             lb = feasibility.label(sc.speed, sc.scene, sc.road) if i else None
             rows.append({"scene": "paper" if i == 0 else specs[i - 1],
                          "feasible": None if i == 0 else bool(lb["feasible"]), **r})

@@ -71,7 +71,8 @@ def test_core_never_imports_apps():
 @pytest.mark.parametrize("module, allowed", [
     # an estimator reads the car's model, the parameters and the sensors; never a
     # controller or the data pipeline
-    ("jax4wis.ekf", {"jax4wis.models", "jax4wis.params", "jax4wis.sensors"}),
+    # (the EKF's Magic-Formula peer reads the tire model too)
+    ("jax4wis.ekf", {"jax4wis.models", "jax4wis.params", "jax4wis.sensors", "jax4wis.tire"}),
     ("jax4wis.lstm", {"jax4wis.rundir", "jax4wis.params", "jax4wis.sensors"}),
     ("jax4wis.models", {"jax4wis.params"}),
 ])

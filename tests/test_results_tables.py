@@ -1,5 +1,6 @@
 """The README's and docs/reproduce.md's result numbers equal the committed results file
-(docs/reproduce-results.json, written by ``jax4wis reproduce --pretrained``): a table
+(docs/reproduce-results.json, written by ``jax4wis reproduce --pretrained``; the tables are
+written from it by ``python -m jax4wis.apps.tables``): a table
 that was not rerun, or was edited by hand, fails here."""
 
 import json
@@ -72,3 +73,16 @@ def test_reproduce_md_sweep_table_is_the_results_file():
                                         "left_road_rate")):
             assert re.fullmatch(rf"{f[k]:.3f} \({s[k]:.3f}\)", cell), (label, k, cell)
         assert cells[4] == f"{f['median_max_departure_m']:.2f}", (label, cells)
+
+
+def test_generated_blocks_are_up_to_date():
+    """Every generated block equals what ``jax4wis.apps.tables`` writes from the committed
+    results file (``python -m jax4wis.apps.tables`` rewrites them)."""
+    from jax4wis.apps import tables
+
+    for page in tables.PAGES:
+        text = (ROOT / page).read_text()
+        assert "<!-- generated:" in text, page
+        assert tables.render(text, RES) == text, f"{page} is stale: python -m jax4wis.apps.tables"
+    with pytest.raises(ValueError, match="unknown generated block"):
+        tables.render("<!-- generated: nope -->\n<!-- /generated -->", RES)

@@ -292,6 +292,11 @@ def _run(out_dir, cfg, progress, log, write):
                                                    cfg.seconds) for i in range(len(specs))]
             timings[f"{ctrl}/{est}_s"] = time.perf_counter() - t0
             log(f"  {ctrl:9s} {est:6s} {timings[f'{ctrl}/{est}_s']:6.1f} s")
+            # each stage's program runs once: free it (and its machine code; fifteen kept
+            # compiled closed loops outgrew the kernel's 65530 memory maps per process,
+            # and LLVM failed with "Cannot allocate memory")
+            _RUNNERS.clear()
+            jax.clear_caches()
     results = _results(cfg, paper, noise, sweep, specs, lstm_info)
     if not write:
         return results
@@ -440,8 +445,8 @@ def report(res) -> str:
               f"{P['departure_ratio']['ekf']} | | | | | | |",
               f"| paper 4WISD-DYC / LSTM | {P['max_departure_m']['lstm']} | "
               f"{P['departure_ratio']['lstm']} | | | | | | |"]
-    lines += ["", "Side-slip error: the largest |beta_hat - beta| before a stop; the EKF has "
-              "its own vy, the LSTM and `none` the side-slip observer "
+    lines += ["", "Side-slip error: the largest |beta_hat - beta| before a stop; the EKFs have "
+              "their own vy, the LSTM and `none` the side-slip observer "
               "(`LoopConfig.sideslip`, docs/design.md section 4); oracle is exact."]
     if me and ml:
         agree = ml["max_departure_m"] < me["max_departure_m"]
@@ -501,7 +506,8 @@ def report(res) -> str:
                      f"{_fmt(f['left_road_rate'])} | {_fmt(f['on_road_no_collision_rate'])} | "
                      f"{_fmt(f['median_max_departure_m'])} | {_fmt(s['collision_rate'])} | "
                      f"{_fmt(s['left_road_rate'])} |")
-    lines += ["", "Figures: fig08_ekf_forces.png, fig09_lstm_forces.png, fig10_steer_phase.png, "
+    lines += ["", "Figures: fig08_ekf_forces.png, fig08b_ekf_mf_forces.png, "
+              "fig09_lstm_forces.png, fig10_steer_phase.png, "
               "fig11_torques.png, fig12_paths.png, fig16_noise_relative_error.png, "
               "fig17_noise_paths.png, sweep_departure.png, sweep_rates.png.", ""]
     return "\n".join(lines)

@@ -1,0 +1,173 @@
+"""The README's and docs/reproduce.md's result tables, written from a reproduce results file.
+
+Each generated block sits between ``<!-- generated: NAME -->`` and ``<!-- /generated -->``
+in a page; ``write`` replaces every block's body with what ``BLOCKS[NAME]`` makes of the
+results, so the pages never drift from the committed results file:
+
+    python -m jax4wis.apps.tables                      # rewrite README.md, docs/reproduce.md
+    python -m jax4wis.apps.tables --check              # exit 1 if a page is stale
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import textwrap
+
+WHEELS = ("FL", "FR", "RL", "RR")
+PAGES = ("README.md", os.path.join("docs", "reproduce.md"))
+RESULTS = os.path.join("docs", "reproduce-results.json")
+
+_BLOCK = re.compile(r"(<!-- generated: ([\w-]+) -->\n)(.*?)(<!-- /generated -->)", re.S)
+
+
+def _yes(v):
+    return "yes" if v else "no"
+
+
+def _fy(m, key):
+    if key.endswith("oracle"):
+        return "0"
+    return " / ".join(f"{m['rmse_fy_N'][w]:.0f}" for w in WHEELS)
+
+
+def _pct(x):
+    return f"{round(100 * x)} %"
+
+
+#: (label, results key) of the paper-scene rows
+PAPER_ROWS = (("oracle forces", "4wisd-dyc/oracle"), ("LSTM (shipped)", "4wisd-dyc/lstm"),
+              ("EKF (ours)", "4wisd-dyc/ekf"), ("EKF, Magic Formula tire", "4wisd-dyc/ekf-mf"))
+PAPER_NUMBERS = (("LSTM (paper)", "0.32", "295 / 288 / 251 / 138"),
+                 ("EKF (paper)", "1.28", "998 / 718 / 729 / 519"))
+
+
+def paper_scene_short(res) -> str:
+    """README: 4wisd-dyc on the paper scene per estimator, and the paper's rows."""
+    ps = res["paper_scene"]
+    lines = ["| estimator | max departure [m] | left road | Fy RMSE FL/FR/RL/RR [N] |",
+             "| --- | ---: | --- | --- |"]
+    for label, key in PAPER_ROWS:
+        if key in ps and ps[key] is not None:
+            m = ps[key]
+            lines.append(f"| {label} | {m['max_departure_m']:.2f} | {_yes(m['left_road'])} | "
+                         f"{_fy(m, key)} |")
+    lines += [f"| {label} | {dep} | no | {fy} |" for label, dep, fy in PAPER_NUMBERS]
+    return "\n".join(lines) + "\n"
+
+
+def paper_scene_long(res) -> str:
+    """docs/reproduce.md: the same with collisions, side-slip errors and ``none``."""
+    ps = res["paper_scene"]
+    lines = ["| 4wisd-dyc, paper scene | max departure [m] | left road | collision | "
+             "max side-slip error [deg] | Fy RMSE FL/FR/RL/RR [N] |",
+             "| --- | ---: | --- | --- | ---: | --- |"]
+    for label, key in PAPER_ROWS + (("none (linear-tire guess)", "4wisd-dyc/none"),):
+        m = ps.get(key)
+        if m is None:
+            continue
+        fy = _fy(m, key)    # over the steps before a stop, if the run left the road
+        lines.append(f"| {label} | {m['max_departure_m']:.2f} | {_yes(m['left_road'])} | "
+                     f"{_yes(m['collision'])} | {m.get('max_beta_error_deg', 0.0):.2f} | {fy} |")
+    lines += [f"| {label} | {dep} | no | no | | {fy} |" for label, dep, fy in PAPER_NUMBERS]
+    return "\n".join(lines) + "\n"
+
+
+#: (label, results key) of the sweep rows
+SWEEP_ROWS = (("4wisd-dyc / oracle", "4wisd-dyc/oracle"), ("4wis / oracle", "4wis/oracle"),
+              ("fws / oracle", "fws/oracle"), ("4wisd-dyc / LSTM (case 1)", "4wisd-dyc/lstm"),
+              ("4wisd-dyc / EKF (case 1)", "4wisd-dyc/ekf"),
+              ("4wisd-dyc / EKF, Magic Formula tire (case 1)", "4wisd-dyc/ekf-mf"),
+              ("4wisd-dyc / none", "4wisd-dyc/none"))
+
+
+def sweep_table(res) -> str:
+    """docs/reproduce.md: sweep rates over the feasible scenes (all in brackets)."""
+    sw = res["sweep"]
+    any_key = next(iter(sw))
+    n_f = sw[any_key]["summary"]["feasible"]["runs"]
+    n = sw[any_key]["summary"]["runs"]
+    lines = [f"The sweep (rates over the {n_f} feasible scenes of {n}; all {n} in brackets):",
+             "", "| controller / estimator | on road, no collision | collision | left road | "
+             "median max departure [m] |", "| --- | ---: | ---: | ---: | ---: |"]
+    for label, key in SWEEP_ROWS:
+        if key not in sw:
+            continue
+        s = sw[key]["summary"]
+        f = s["feasible"]
+        cells = [f"{f[k]:.3f} ({s[k]:.3f})" for k in ("on_road_no_collision_rate",
+                                                       "collision_rate", "left_road_rate")]
+        lines.append(f"| {label} | " + " | ".join(cells)
+                     + f" | {f['median_max_departure_m']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def sweep_sentence(res) -> str:
+    """README: the sweep in one paragraph."""
+    f = {k: v["summary"]["feasible"] for k, v in res["sweep"].items()}
+    n_all = res["sweep"]["4wisd-dyc/oracle"]["summary"]["runs"]
+    n = f["4wisd-dyc/oracle"]["runs"]
+    ok = {k: v["on_road_no_collision_rate"] for k, v in f.items()}
+    hits = round(f["4wisd-dyc/oracle"]["collision_rate"] * n)
+    ests = f"{_pct(ok['4wisd-dyc/lstm'])} with the shipped LSTM, "
+    if "4wisd-dyc/ekf-mf" in ok:
+        ests += (f"{_pct(ok['4wisd-dyc/ekf'])} with the EKF and "
+                 f"{_pct(ok['4wisd-dyc/ekf-mf'])} with its Magic-Formula peer")
+    else:
+        ests += f"{_pct(ok['4wisd-dyc/ekf'])} with the EKF"
+    text = (f"Over the sweep ({n_all} random scenes: 40-120 km/h, obstacle 30-100 m, a low-mu "
+            f"patch 0.1-0.85 before, over or after it, a quarter split-mu), among the {n} a "
+            f"point mass could pass (`jax4wis/feasibility.py`), the car stays on the road "
+            f"and misses the obstacle in {_pct(ok['4wisd-dyc/oracle'])} of the runs with "
+            f"oracle forces (4wisd-dyc; 4wis {_pct(ok['4wis/oracle'])}, fws "
+            f"{_pct(ok['fws/oracle'])}; {hits} of {n} hit the obstacle), {ests} (case-1 "
+            f"noise); median maximum departure "
+            f"{f['4wisd-dyc/oracle']['median_max_departure_m']:.2f} m (oracle).")
+    return textwrap.fill(text, width=90, break_on_hyphens=False) + "\n"
+
+
+BLOCKS = {"paper-scene-short": paper_scene_short, "paper-scene-long": paper_scene_long,
+          "sweep-table": sweep_table, "sweep-sentence": sweep_sentence}
+
+
+def render(text: str, res) -> str:
+    """``text`` with every generated block's body rewritten from ``res``."""
+    def sub(m):
+        name = m.group(2)
+        if name not in BLOCKS:
+            raise ValueError(f"unknown generated block {name!r}; known: {', '.join(BLOCKS)}")
+        return m.group(1) + BLOCKS[name](res) + m.group(4)
+    return _BLOCK.sub(sub, text)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--results", default=RESULTS, help=f"results file (default {RESULTS})")
+    ap.add_argument("--root", default=".", help="project root holding the pages")
+    ap.add_argument("--check", action="store_true", help="only check; exit 1 if stale")
+    a = ap.parse_args(argv)
+    with open(os.path.join(a.root, a.results)) as f:
+        res = json.load(f)
+    stale = []
+    for page in PAGES:
+        path = os.path.join(a.root, page)
+        with open(path) as f:
+            text = f.read()
+        new = render(text, res)
+        if new != text:
+            stale.append(page)
+            if not a.check:
+                with open(path, "w") as f:
+                    f.write(new)
+    if a.check and stale:
+        print(f"stale: {', '.join(stale)} (python -m jax4wis.apps.tables)", file=sys.stderr)
+        return 1
+    print(("rewrote " + ", ".join(stale)) if stale else "up to date")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -128,10 +128,10 @@ class LoopConfig:
 
     @property
     def ekf_config(self) -> ekf.EKFConfig:
-        """The filter this estimator runs: ``self.ekf``, except that ``ekf-mf`` with a
-        linear-tire ``self.ekf`` (the default) runs ``ekf.EKFConfig.magic()``."""
-        if self.estimator == "ekf-mf" and self.ekf.tire == "linear":
-            return ekf.EKFConfig.magic()
+        """The filter this estimator runs: ``self.ekf``, with the Magic Formula tire for
+        ``ekf-mf`` (its covariances kept: the default's are ``ekf.EKFConfig.magic()``'s)."""
+        if self.estimator == "ekf-mf":
+            return dataclasses.replace(self.ekf, tire="magic")
         return self.ekf
 
     @property
@@ -166,6 +166,8 @@ class Log(NamedTuple):
     vx: jax.Array
     vy: jax.Array
     r: jax.Array
+    r_meas: jax.Array     # [rad/s] the yaw rate the estimator read (with its sensor noise;
+                          # the true one for oracle and none, which read no sensor)
     beta: jax.Array       # [rad] true side-slip atan(vy / vx)
     beta_hat: jax.Array
     delta: jax.Array      # (4,) [rad] actual steer
@@ -366,7 +368,12 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
         s_next = jax.tree.map(lambda a, b: jnp.where(c.off_road, a, b), s, s_next)
         off_road = c.off_road | (s_next.y < scen.scene.edge_right) | (
             s_next.y > scen.scene.edge_left)
+    consumer = {"ekf": "ekf", "ekf-mf": "ekf", "lstm": "lstm"}.get(cfg.estimator)
+    # the same key as _estimate's reading: the same noise draw
+    r_meas = (s.r if consumer is None
+              else _readings(key, cfg, scen.noise_gain, consumer, s, out).yaw_rate)
     log = Log(x=s_next.x, y=s_next.y, psi=s_next.psi, vx=s_next.vx, vy=s_next.vy, r=s_next.r,
+              r_meas=r_meas,
               beta=jnp.arctan2(s_next.vy, jnp.maximum(s_next.vx, 1.0)), beta_hat=beta_hat,
               delta=s_next.delta, torque=s_next.torque, steer_cmd=u, torque_cmd=torque,
               r_des=r_des, mz=mz, y_ref=y_r[0], phi_ref=phi_r[0], qp_status=res.status,

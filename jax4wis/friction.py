@@ -13,8 +13,9 @@ much neither makes an observation nor lowers the friction read.
 
 The estimate follows the lower of the axles' observations with time constant
 ``tau_observe`` and relaxes toward the nominal friction with ``tau_recover`` when nothing
-is observed; it never drops below the largest force utilisation sqrt(Fx^2 + Fy^2) / Fz
-(a tire cannot carry more than the road gives). docs/design.md section 4.
+is observed; it never drops below the larger axle's force utilisation
+sqrt((sum Fx)^2 + (sum Fy)^2) / sum Fz (an axle cannot carry more than the road gives).
+docs/design.md section 4.
 """
 
 from __future__ import annotations
@@ -36,12 +37,16 @@ class FrictionConfig:
       tau_observe: [s] time constant toward an observed friction.
       tau_recover: [s] toward ``mu_nominal`` when no axle observes one.
       min_slip: [rad] axle slip below which the force is not read (2 deg: below it the
-        force hardly depends on mu, so a small error in the estimated slip, or the tire's
-        relaxation lag, would read as a very low friction; a 0.25 road's tire is already
-        10 % below the linear force there, a 0.85 road's 1 %).
+        force depends little on mu, so a small error in the estimated slip, or the tire's
+        relaxation lag, would read as a very low friction; at 2 deg a 0.25 road's tire is
+        about a third below the linear force, a 0.85 road's about 4 %).
       slip_margin: [rad] error allowed in the estimated slip (1 deg): an axle observes
         only if its force is short of the high-friction force at |alpha| - slip_margin,
-        and the friction it reads is the one at that smaller slip (the higher of the two).
+        and reads the friction at that smaller slip (below the force's peak, the higher
+        friction of the two).
+      fx_share: [-] an axle is not read while its |sum Fx| exceeds this share of its
+        |sum Fy|: the inversion is pure-slip, and drive or brake force lowers the lateral
+        force at the same slip (combined slip), which would read as low friction.
       shortfall: [-] the force must be below (1 - shortfall) F(alpha; MU_MAX) to observe.
       mu_nominal: [-] the prior (and the start).
       iterations: bisection steps (2^-20 of the range).
@@ -51,6 +56,7 @@ class FrictionConfig:
     tau_recover: float = 2.0
     min_slip: float = 0.035
     slip_margin: float = 0.017
+    fx_share: float = 0.25
     shortfall: float = 0.15
     mu_nominal: float = MU_NOMINAL
     iterations: int = 20
@@ -61,6 +67,8 @@ class FrictionConfig:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if not 0 <= self.slip_margin < self.min_slip:
             raise ValueError(f"slip_margin: must be in [0, min_slip), got {self.slip_margin}")
+        if not self.fx_share >= 0:
+            raise ValueError(f"fx_share: must be >= 0, got {self.fx_share}")
         if not 0 < self.shortfall < 1:
             raise ValueError(f"shortfall: must be in (0, 1), got {self.shortfall}")
         if not MU_MIN <= self.mu_nominal <= MU_MAX:
@@ -95,8 +103,9 @@ def axle_slips(params: VehicleParams, vx, vy, r, delta):
     return steer - jnp.arctan2(vy + xa * r, vx)
 
 
-def observe(cfg: FrictionConfig, params: VehicleParams, vx, vy, r, delta, fy, fz):
-    """(observed [bool], mu [-]): the lower of the axles' observed frictions."""
+def observe(cfg: FrictionConfig, params: VehicleParams, vx, vy, r, delta, fy, fz, fx=None):
+    """(observed [bool], mu [-]): the lower of the axles' observed frictions (``fx`` (4,):
+    the estimated longitudinal forces, for ``fx_share``; None: not checked)."""
     slip = axle_slips(params, vx, vy, r, delta)
     alpha = jnp.maximum(jnp.abs(slip) - cfg.slip_margin, 0.0)
     fy_s = jnp.stack([fy[0] + fy[1], fy[2] + fy[3]])
@@ -106,6 +115,9 @@ def observe(cfg: FrictionConfig, params: VehicleParams, vx, vy, r, delta, fy, fz
     # a force against its slip is inconsistent data (an estimate's error), not friction
     ok = ((alpha > cfg.min_slip - cfg.slip_margin) & (slip * fy_s > 0)
           & (fy_a < (1.0 - cfg.shortfall) * f_hi))
+    if fx is not None:
+        fx_a = jnp.abs(jnp.stack([fx[0] + fx[1], fx[2] + fx[3]]))
+        ok = ok & (fx_a <= cfg.fx_share * fy_a)
     mu = jnp.stack([axle_friction(params, alpha[i], fy_a[i], fz_a[i], cfg.iterations)
                     for i in range(2)])
     return jnp.any(ok), jnp.min(jnp.where(ok, mu, MU_MAX))
@@ -116,9 +128,13 @@ def step(cfg: FrictionConfig, params: VehicleParams, mu_hat, vx, vy, r, delta, f
     """The estimate after one step of ``dt`` [s] from the estimated lateral velocity
     ``vy`` [m/s], yaw rate ``r``, steer ``delta`` (4,), estimated forces ``fx``, ``fy``
     (4,) and loads ``fz`` (4,) [N]."""
-    seen, mu_obs = observe(cfg, params, vx, vy, r, delta, fy, fz)
+    seen, mu_obs = observe(cfg, params, vx, vy, r, delta, fy, fz, fx)
     target = jnp.where(seen, mu_obs, cfg.mu_nominal)
     tau = jnp.where(seen, cfg.tau_observe, cfg.tau_recover)
     mu = mu_hat + jnp.minimum(dt / tau, 1.0) * (target - mu_hat)
-    util = jnp.max(jnp.sqrt(fx * fx + fy * fy) / jnp.maximum(fz, 1.0))
+    # the floor from axle sums (an estimate's left-right split is its weakest part, and a
+    # light inner wheel would inflate a per-wheel ratio)
+    fx_a, fy_a = (jnp.stack([f[0] + f[1], f[2] + f[3]]) for f in (fx, fy))
+    fz_a = jnp.stack([fz[0] + fz[1], fz[2] + fz[3]])
+    util = jnp.max(jnp.sqrt(fx_a * fx_a + fy_a * fy_a) / jnp.maximum(fz_a, 1.0))
     return jnp.clip(jnp.maximum(mu, util), MU_MIN, MU_MAX)

@@ -5,7 +5,8 @@ the friction the controllers assume (nominal, estimated, oracle), in the closed 
 ``scenarios.SWEEP`` drawn from another stream than reproduce's sweep; every setting runs
 the same scenes. The settings (name: estimator, side-slip, friction, noise case):
 
-* ``lstm/observer``, ``lstm/integrate``: the shipped LSTM, case-1 noise;
+* ``lstm/observer``, ``lstm/integrate``, ``lstm/mu-estimated``: the shipped LSTM, case-1
+  noise;
 * ``oracle/mu-oracle``, ``oracle/mu-estimated``, ``oracle/mu-nominal``: true forces;
 * ``ekf-mf/mu-oracle``, ``ekf-mf/mu-estimated``: the Magic-Formula EKF, case-1 noise.
 
@@ -35,6 +36,7 @@ from jax4wis.params import VehicleParams
 SETTINGS = {
     "lstm/observer": ("lstm", "observer", "oracle", "oracle", 1),
     "lstm/integrate": ("lstm", "integrate", "oracle", "oracle", 1),
+    "lstm/mu-estimated": ("lstm", "observer", "estimated", "nominal", 1),
     "oracle/mu-oracle": ("oracle", "observer", "oracle", "oracle", 0),
     "oracle/mu-estimated": ("oracle", "observer", "estimated", "nominal", 0),
     "oracle/mu-nominal": ("oracle", "observer", "nominal", "nominal", 0),

@@ -90,7 +90,7 @@ def test_desired_yaw_rate_lags_the_four_wheel_steer_bicycle_model_and_is_frictio
 def test_desired_yaw_rate_of_a_parallel_steer_is_zero_and_the_paper_form_is_front_only():
     v, d = units.kmh(80.0), units.deg(1.0)
     crab = jnp.full(4, d)
-    _, r_des = dyc.desired_yaw_rate(CFG, P, 0.0, v, crab, 0.85, 1.0)   # dt = 10 tau: settled
+    _, r_des = dyc.desired_yaw_rate(CFG, P, 0.0, v, crab, 0.85, 1.0)   # r_o itself is 0
     assert abs(float(r_des)) < 1e-9
     r_t = 0.0
     for _ in range(200):

@@ -107,3 +107,15 @@ def test_stop_off_road_freezes_a_lost_run():
     assert np.all(log.y[k:] == log.y[k - 1]) and np.all(log.x[k:] == log.x[k - 1])
     assert np.all(log.qp_iterations[k:] == 0)
     assert np.all(off[k:])
+
+
+def test_the_logged_yaw_rate_reading_is_the_true_one_plus_table_v_noise(ekf_noisy, ekf_clean):
+    """Log.r_meas is the reading at the step's start (Log.r is after it): without noise
+    it equals the previous step's r; with case-1 noise its error has Table V's yaw-rate
+    variance (0.02 (rad/s)^2 read from the table, not from sensors.py) within sampling
+    error over 3 x 199 draws."""
+    clean = ekf_clean[0]
+    np.testing.assert_array_equal(clean.r_meas[1:], clean.r[:-1])
+    err = (ekf_noisy.r_meas[:, 1:] - ekf_noisy.r[:, :-1]).ravel()
+    assert abs(np.mean(err)) < 4 * 0.02 ** 0.5 / err.size ** 0.5
+    np.testing.assert_allclose(np.std(err), 0.02 ** 0.5, rtol=0.12)

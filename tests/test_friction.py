@@ -40,7 +40,7 @@ def test_axle_friction_inverts_the_force_where_the_tire_is_saturated():
     fz = jnp.asarray([4000.0, 4000.0])
     inv = jax.jit(lambda a, f: friction.axle_friction(P, a, f, fz))
     for mu in (0.15, 0.3, 0.5, 0.8):
-        alpha = units.deg(8.0)          # past the peak on every friction here
+        alpha = units.deg(8.0)          # past the peak below 0.5, near it above
         f = _mf_lateral(alpha, np.asarray(fz), mu).sum()
         np.testing.assert_allclose(float(inv(alpha, f)), mu, rtol=1e-3)
     # a force above the high-friction curve is clipped to the range
@@ -82,12 +82,29 @@ def test_estimate_falls_to_the_patch_friction_on_plant_data():
     assert mus[x < 15.0].min() > 0.6, mus[x < 15.0].min()
     late = on[50:]                                   # 0.5 s after the front axle's arrival
     np.testing.assert_allclose(np.median(mus[late]), mu_patch, atol=0.06)
-    util = np.max(np.hypot(np.asarray(out.fx), np.asarray(out.fy)) / np.asarray(out.fz), 1)
+    ax = lambda f: np.stack([f[:, 0] + f[:, 1], f[:, 2] + f[:, 3]], 1)  # noqa: E731
+    fx, fy, fz = (ax(np.asarray(v)) for v in (out.fx, out.fy, out.fz))
+    util = np.max(np.hypot(fx, fy) / fz, 1)
     assert np.all(mus >= util[:len(mus)] - 1e-6)
+
+
+def test_an_axle_under_drive_force_is_not_read():
+    """Pure-slip inversion: a saturated axle with as much Fx as Fy would read as ice."""
+    cfg = friction.FrictionConfig()
+    fz = jnp.full(4, 4000.0)
+    delta = jnp.asarray([units.deg(6.0)] * 2 + [0.0, 0.0])
+    fy = jnp.asarray([1000.0, 1000.0, 0.0, 0.0])          # 0.25 of the load at 6 deg slip
+    seen, mu = friction.observe(cfg, P, 20.0, 0.0, 0.0, delta, fy, fz)
+    assert bool(seen) and float(mu) < 0.4
+    seen, _ = friction.observe(cfg, P, 20.0, 0.0, 0.0, delta, fy, fz,
+                               fx=jnp.asarray([900.0, 900.0, 0.0, 0.0]))
+    assert not bool(seen)
 
 
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="shortfall"):
         friction.FrictionConfig(shortfall=1.5)
+    with pytest.raises(ValueError, match="fx_share"):
+        friction.FrictionConfig(fx_share=-1.0)
     with pytest.raises(ValueError, match="tau_observe"):
         friction.FrictionConfig(tau_observe=0.0)

@@ -399,8 +399,18 @@ def simulate(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, n_s
     by reverse mode. ``checkpoint=True`` recomputes each control step in the backward
     pass (``jax.checkpoint``) instead of storing its plant substeps and QP internals:
     reverse-mode memory then grows with the carry per step only."""
+    return run(params, weights, scen, init(params, scen, cfg, lstm_est), n_steps, cfg,
+               lstm_est, gains, checkpoint)
+
+
+def run(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carry,
+        n_steps: int, cfg: LoopConfig, lstm_est=None, gains: dyc.DYCGains | None = None,
+        checkpoint: bool = False):
+    """``simulate`` from the Carry ``c`` (``init``'s, or a previous ``run``'s): running
+    a loop in pieces gives the same steps as one run, with the host between the pieces
+    (progress, early stops)."""
     def body(c, _):
         return step(params, weights, scen, c, cfg, lstm_est, gains)
     if checkpoint:
         body = jax.checkpoint(body)
-    return jax.lax.scan(body, init(params, scen, cfg, lstm_est), None, length=n_steps)
+    return jax.lax.scan(body, c, None, length=n_steps)

@@ -48,7 +48,10 @@ def test_cli_refuses_bad_input(capsys, tmp_path):
     assert "--process-id" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
-def test_same_seed_same_results(tiny, tmp_path):
+def test_same_seed_same_results_also_in_pieces(tiny, tmp_path, monkeypatch):
+    """The loop run in pieces of 12 steps (30 = 12 + 12 + 6 of a third, cut) gives the
+    one-piece run's results byte for byte."""
+    monkeypatch.setattr(reproduce, "CHUNK_STEPS", 12)
     reproduce.run(str(tmp_path), TINY, progress=False, log=lambda m: None)
     assert (tmp_path / "results.json").read_bytes() == (tiny / "results.json").read_bytes()
 

@@ -260,10 +260,13 @@ def _build_parser():
 
     r = sub.add_parser("reproduce", help="the paper's study end to end (the main job)",
                        description="The paper's study end to end: closed-loop training data "
-                       "and LSTM training (or --pretrained), the paper scene for fws, 4wis and "
-                       "4wisd-dyc with the estimators none, ekf, lstm and oracle, the sensor-noise "
-                       "cases 1 and 2 for the EKF and the LSTM, and a Monte Carlo sweep of "
-                       "random friction scenarios per estimator with 4wisd-dyc, all in batched "
+                       "and LSTM training (or --pretrained), the paper scene for 4wisd-dyc with the "
+                       "estimators none, ekf, ekf-mf (the EKF with a Magic Formula tire), lstm "
+                       "and oracle and for fws and 4wis with oracle forces (--all-pairs: with "
+                       "every estimator), the sensor-noise cases 1 and 2 for the EKFs and the "
+                       "LSTM, and a Monte Carlo sweep of random friction scenarios per "
+                       "estimator with 4wisd-dyc and for fws and 4wis with oracle forces, "
+                       "each scene labelled feasible or not without a controller, all in batched "
                        "compiled runs sharded across the JAX devices. Writes results.json (every "
                        "number, units in key names; same seed, same file), timings.json, "
                        "trajectories.npz, figures like the paper's Figs. 8-17 and report.md, "
@@ -280,6 +283,9 @@ def _build_parser():
                    help="sweep scenarios per estimator (default 256; --full 1024)")
     r.add_argument("--seconds", type=_duration(), default=10.0,
                    help="length of every run [s] (default 10, the paper's)")
+    r.add_argument("--all-pairs", action="store_true",
+                   help="fws and 4wis on the paper scene with every estimator too (8 more "
+                   "compiled loops, about 4 minutes on 2 CPU cores)")
     r.add_argument("--seed", type=_seed, default=0, help="root seed (default 0)")
     _output_args(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -460,7 +466,8 @@ def _cmd_reproduce(a):
     _host_devices(a.host_devices)
     from jax4wis.apps import reproduce
 
-    kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed}
+    kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed,
+          "all_pairs": a.all_pairs}
     if a.sweep is not None:
         if a.sweep < 0:
             raise UsageError(f"--sweep must be >= 0, got {a.sweep}")

@@ -5,7 +5,8 @@ Steps (each a batched, compiled run):
 1. the LSTM: the shipped weights (``pretrained``), or closed-loop training data
    (``loopdata``) and ``training.train`` on it;
 2. the paper's scene (docs/design.md section 7: 80 km/h, 10 s, mu 0.85 -> 0.2 -> 0.85, obstacle
-   avoided by the APF) for every controller x estimator;
+   avoided by the APF) for 4wisd-dyc with every estimator, and for fws and 4wis with
+   oracle forces (``all_pairs``: with every estimator);
 3. the sensor-noise cases 1 and 2 (Tables V and VI) for the EKFs and the LSTM, 4wisd-dyc;
 4. a sweep of random scenes (``scenarios.SWEEP``: speed 40-120 km/h, obstacle 30-100 m,
    a low-mu patch 0.1-0.85 before, over or after it, a quarter split-mu, noise seed) per
@@ -24,10 +25,11 @@ would otherwise hold its whole batch in the QP's vmapped loop; so departures of 
 that left the road are measured up to that moment, and so are the force RMSEs. The
 paper's MPC weights (Q = 1, R = 1000) with a 0.05 s prediction step and the toe term
 (``mpc.MPCConfig``, ``mpc.MPCWeights``); the APF reference planned for the scene's speed
-and its true friction map (``scenarios.scene_for``, ``PLANNER``); the DYC's friction bound uses the true mu
-(``mu_mode="oracle"``), so the estimators differ only in the forces and side-slip they
-supply; the EKF with the printed covariances, and beside it its peer ``ekf-mf`` (the same
-filter with the plant's Magic Formula tire at the DYC's friction, ``ekf.EKFConfig.magic``);
+and its true friction map (``scenarios.scene_for``, ``PLANNER``); the DYC's friction
+bound uses the true mu (``mu_mode="oracle"``); the EKF with the printed covariances, and
+beside it its peer ``ekf-mf`` (the same filter with the plant's Magic Formula tire at the
+DYC's friction, ``ekf.EKFConfig.magic``: so the peer, unlike the other estimators, also
+knows the true friction; ``sim/estimator_options.py`` runs it with the estimated one);
 side-slip for the LSTM and ``none`` from the observer (``LoopConfig.sideslip``).
 """
 
@@ -44,7 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax4wis import closed_loop, dyc, feasibility, metrics, mpc, scenarios, sharding, units
-from jax4wis.params import WHEELS, VehicleParams
+from jax4wis.apps.report import report
+from jax4wis.params import VehicleParams
 
 ESTIMATORS = ("none", "ekf", "ekf-mf", "lstm", "oracle")
 #: the estimators that get sensor noise (the paper's two, and the EKF's peer)
@@ -73,6 +76,9 @@ class ReproduceConfig:
       pretrained: use the shipped LSTM instead of training one.
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
+      all_pairs: fws and 4wis on the paper scene with every estimator, not only with
+        oracle forces (each pair its own compiled loop: about half a minute each on 2 CPU
+        cores, for one run).
       seed: root of every random draw (scenarios, noise, data, training).
     """
 
@@ -86,6 +92,7 @@ class ReproduceConfig:
     pretrained: bool = False
     controllers: tuple = closed_loop.CONTROLLERS
     estimators: tuple = ESTIMATORS
+    all_pairs: bool = False
     seed: int = 0
 
     def __post_init__(self):
@@ -113,7 +120,7 @@ def _f(v):
 
 
 #: what the APF planner knows of the friction: the true map, as the DYC's bound does
-#: (``mu_mode="oracle"``), so the estimators differ only in forces and side-slip
+#: (``mu_mode="oracle"``)
 PLANNER = "oracle"
 
 
@@ -151,24 +158,50 @@ WEIGHTS = mpc.MPCWeights()
 CONTROL_DT = loop_config("4wisd-dyc", "oracle", False).plant.control_dt
 
 
+#: control steps per compiled call of a stage's loop (1 s at 100 Hz): progress between
+#: calls, at the price of a host round trip each
+CHUNK_STEPS = 100
+
+
 def runner(controller, estimator, n_steps, noisy):
-    """A cached jitted, vmapped closed loop: (Scenario batch, LSTM estimator or None) ->
-    Log batch (the estimator is an argument, so new weights of one shape reuse it)."""
+    """A cached pair of jitted, vmapped functions and the steps per call: ``start``
+    (Scenario batch, LSTM estimator or None) -> Carry batch, and ``advance`` (Scenario
+    batch, Carry batch, estimator) -> (Carry, Log of the next steps). The estimator is an
+    argument, so new weights of one shape reuse them."""
     cfg = loop_config(controller, estimator, noisy)
-    key = (cfg, n_steps)
+    chunk = max(1, min(CHUNK_STEPS, n_steps))
+    key = (cfg, chunk)
     if key not in _RUNNERS:
         params = VehicleParams()
-        _RUNNERS[key] = jax.jit(jax.vmap(lambda sc, est: closed_loop.simulate(
-            params, WEIGHTS, sc, n_steps, cfg, est)[1], in_axes=(0, None)))
+        start = jax.jit(jax.vmap(lambda sc, est: closed_loop.init(params, sc, cfg, est),
+                                 in_axes=(0, None)))
+        advance = jax.jit(jax.vmap(lambda sc, c, est: closed_loop.run(
+            params, WEIGHTS, sc, c, chunk, cfg, est), in_axes=(0, 0, None)))
+        _RUNNERS[key] = (start, advance, chunk)
     return _RUNNERS[key]
 
 
-def run_batch(controller, estimator, scens, n_steps, noisy=False, lstm_est=None):
-    """Run a list of Scenarios as one sharded batch; returns the Log as NumPy, (B, T, ...)."""
+def run_batch(controller, estimator, scens, n_steps, noisy=False, lstm_est=None,
+              progress=False):
+    """Run a list of Scenarios as one sharded batch; returns the Log as NumPy, (B, T, ...).
+    ``progress``: a bar in simulated scenario-seconds (with their rate per second)."""
+    from tqdm import tqdm
+
     batch, _ = sharding.shard_batch(scenarios.stack(scens), len(scens))
     est = sharding.replicate(lstm_est) if estimator == "lstm" else None
-    logs = runner(controller, estimator, n_steps, noisy)(batch, est)
-    return jax.tree.map(lambda v: v[:len(scens)], sharding.to_host(logs))
+    start, advance, chunk = runner(controller, estimator, n_steps, noisy)
+    c, pieces, done = start(batch, est), [], 0
+    with tqdm(total=round(len(scens) * n_steps * CONTROL_DT, 3), unit="scenario-s",
+              desc=f"{controller} {estimator}", disable=not progress, leave=False,
+              bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} "
+                         "{unit} [{elapsed}<{remaining}, {rate_fmt}]") as bar:
+        while done < n_steps:   # the last piece may run past n_steps: cut below
+            c, lg = advance(batch, c, est)
+            pieces.append(sharding.to_host(lg))
+            step = min(chunk, n_steps - done)
+            done += chunk
+            bar.update(round(len(scens) * step * CONTROL_DT, 3))
+    return jax.tree.map(lambda *v: np.concatenate(v, axis=1)[:len(scens), :n_steps], *pieces)
 
 
 def _take(log, i):
@@ -258,45 +291,52 @@ def _run(out_dir, cfg, progress, log, write):
     traj = {}         # name -> Log of one run, for figures and re-derivation
     noise = {}        # estimator -> {case: metrics}
     sweep = {}        # estimator -> [metrics]
-    for est in cfg.estimators:
-        for ctrl in cfg.controllers:
-            t0 = time.perf_counter()
-            if ctrl != "4wisd-dyc":
-                scens = [paper_scene(cfg.seed, 0.0)]
-                if est == "oracle":   # the controllers compared over the sweep
-                    scens += [_scenario(sp) for sp in specs]
-                lg = run_batch(ctrl, est, scens, n, False, lstm_est)
-                g = _take(lg, 0)
-                paper[ctrl, est] = _metrics(g, paper_scene(), cfg.seconds)
-                traj[f"{ctrl}/{est}"] = g
-                if est == "oracle":
-                    sweep[f"{ctrl}/{est}"] = [_metrics(_take(lg, 1 + i), scens[1 + i],
-                                                       cfg.seconds) for i in range(len(specs))]
-            else:
-                noisy = est in NOISY
-                gains = [0.0, 1.0, float(np.sqrt(2.0))] if noisy else [0.0]
-                scens = [paper_scene(cfg.seed, gn) for gn in gains]
-                scens += [_scenario(sp, 1.0 if noisy else 0.0) for sp in specs]
-                lg = run_batch(ctrl, est, scens, n, noisy, lstm_est)
-                g = _take(lg, 0)
-                paper[ctrl, est] = _metrics(g, paper_scene(), cfg.seconds)
-                traj[f"{ctrl}/{est}"] = g
-                if noisy:
-                    noise[est] = {}
-                    for case in (1, 2):
-                        gc = _take(lg, case)
-                        traj[f"{ctrl}/{est}/noise{case}"] = gc
-                        noise[est][case] = _metrics(gc, paper_scene(), cfg.seconds)
-                k0 = len(gains)
-                sweep[f"{ctrl}/{est}"] = [_metrics(_take(lg, k0 + i), scens[k0 + i],
+    pairs = [(est, ctrl) for est in cfg.estimators for ctrl in cfg.controllers
+             if cfg.all_pairs or ctrl == "4wisd-dyc" or est == "oracle"]
+    stage, n_stages = 0, len(pairs)
+    log(f"closed loop, {n_stages} stages (controller/estimator): "
+        + ", ".join(f"{c}/{e}" for e, c in pairs))
+    for est, ctrl in pairs:
+        t0 = time.perf_counter()
+        if ctrl != "4wisd-dyc":
+            scens = [paper_scene(cfg.seed, 0.0)]
+            if est == "oracle":   # the controllers compared over the sweep
+                scens += [_scenario(sp) for sp in specs]
+            lg = run_batch(ctrl, est, scens, n, False, lstm_est, progress)
+            g = _take(lg, 0)
+            paper[ctrl, est] = _metrics(g, paper_scene(), cfg.seconds)
+            traj[f"{ctrl}/{est}"] = g
+            if est == "oracle":
+                sweep[f"{ctrl}/{est}"] = [_metrics(_take(lg, 1 + i), scens[1 + i],
                                                    cfg.seconds) for i in range(len(specs))]
-            timings[f"{ctrl}/{est}_s"] = time.perf_counter() - t0
-            log(f"  {ctrl:9s} {est:6s} {timings[f'{ctrl}/{est}_s']:6.1f} s")
-            # each stage's program runs once: free it (and its machine code; fifteen kept
-            # compiled closed loops outgrew the kernel's 65530 memory maps per process,
-            # and LLVM failed with "Cannot allocate memory")
-            _RUNNERS.clear()
-            jax.clear_caches()
+        else:
+            noisy = est in NOISY
+            gains = [0.0, 1.0, float(np.sqrt(2.0))] if noisy else [0.0]
+            scens = [paper_scene(cfg.seed, gn) for gn in gains]
+            scens += [_scenario(sp, 1.0 if noisy else 0.0) for sp in specs]
+            lg = run_batch(ctrl, est, scens, n, noisy, lstm_est, progress)
+            g = _take(lg, 0)
+            paper[ctrl, est] = _metrics(g, paper_scene(), cfg.seconds)
+            traj[f"{ctrl}/{est}"] = g
+            if noisy:
+                noise[est] = {}
+                for case in (1, 2):
+                    gc = _take(lg, case)
+                    traj[f"{ctrl}/{est}/noise{case}"] = gc
+                    noise[est][case] = _metrics(gc, paper_scene(), cfg.seconds)
+            k0 = len(gains)
+            sweep[f"{ctrl}/{est}"] = [_metrics(_take(lg, k0 + i), scens[k0 + i],
+                                               cfg.seconds) for i in range(len(specs))]
+        dt_stage = timings[f"{ctrl}/{est}_s"] = time.perf_counter() - t0
+        stage += 1
+        log(f"[{stage}/{n_stages}] {ctrl}/{est}: {len(scens)} run(s) x {cfg.seconds:g} s "
+            f"in {dt_stage:.1f} s ({len(scens) * cfg.seconds / dt_stage:.0f} "
+            "scenario-s/s, compiling included)")
+        # each stage's program runs once: free it (and its machine code; fifteen kept
+        # compiled closed loops outgrew the kernel's 65530 memory maps per process,
+        # and LLVM failed with "Cannot allocate memory")
+        _RUNNERS.clear()
+        jax.clear_caches()
     results = _results(cfg, paper, noise, sweep, specs, lstm_info)
     if not write:
         return results
@@ -306,9 +346,10 @@ def _run(out_dir, cfg, progress, log, write):
     np.savez_compressed(os.path.join(out_dir, "trajectories.npz"), **{
         f"{name}:{field}": np.asarray(v) for name, g in traj.items()
         for field, v in g._asdict().items()})
-    plots.reproduce_figures(traj, results, out_dir)
+    log("figures")
+    figures = plots.reproduce_figures(traj, results, out_dir) or ()
     with open(os.path.join(out_dir, "report.md"), "w") as f:
-        f.write(report(results))
+        f.write(report(results, figures))
     timings["total_s"] = time.perf_counter() - t_start
     with open(os.path.join(out_dir, "timings.json"), "w") as f:
         json.dump({**{k: round(v, 2) for k, v in timings.items()},
@@ -384,130 +425,3 @@ def _results(cfg, paper, noise, sweep, specs, lstm_info):
                              "runs": [{"scenario": sp, "feasibility": lb, "metrics": m}
                                       for sp, lb, m in zip(specs, labels, ms)]}
     return res
-
-
-def _fmt(v, nd=2):
-    return "n/a" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
-
-
-def report(res) -> str:
-    """report.md: our numbers beside the paper's, and where we agree and where not."""
-    P = res["paper"]
-    ps = res["paper_scene"]
-    lines = ["# jax4wis reproduce: report", "",
-             "Paper: Lim et al., path tracking with 4WIS MPC + DYC and LSTM/EKF tire-force "
-             "estimators on a mu 0.85 -> 0.2 -> 0.85 road (CarSim). Ours: our own truth plant "
-             "(jax4wis/vehicle.py), the settings in results.json `config`. Our numbers will "
-             "not equal the paper's; they are what we measured.", ""]
-    # Table III
-    lines += ["## Tire-force RMSE, paper scene, 4WISD-DYC (Table III)", "",
-              "| estimator | " + " | ".join(f"Fx {w}" for w in WHEELS) + " | "
-              + " | ".join(f"Fy {w}" for w in WHEELS) + " |",
-              "| --- |" + " ---: |" * 8]
-    for est in ("ekf", "ekf-mf", "lstm", "none", "oracle"):
-        m = ps.get(f"4wisd-dyc/{est}")
-        if m is not None:
-            vals = [m["rmse_fx_N"][w] for w in WHEELS] + [m["rmse_fy_N"][w] for w in WHEELS]
-            lines.append(f"| {est} (ours) | " + " | ".join(f"{v:.0f}" for v in vals) + " |")
-        elif f"4wisd-dyc/{est}" in ps:
-            lines.append(f"| {est} (ours) | non-finite run |" + " |" * 7)
-    for est in ("ekf", "lstm"):
-        t = P["table_iii_rmse_N"][est]
-        lines.append(f"| {est} (paper) | " + " | ".join(f"{v:.1f}" for v in t["fx"] + t["fy"])
-                     + " |")
-    me, ml = ps.get("4wisd-dyc/ekf"), ps.get("4wisd-dyc/lstm")
-    if me and ml:
-        wins = sum(ml[k][w] < me[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
-        lines += ["", f"LSTM below EKF in {wins} of 8 channels (paper: 6 of 8, all but Fx FR "
-                  "and Fx RR)."]
-    mp = ps.get("4wisd-dyc/ekf-mf")
-    if mp and ml:
-        wins = sum(ml[k][w] < mp[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
-        fy_l, fy_p = (np.mean(list(m["rmse_fy_N"].values())) for m in (ml, mp))
-        lines += ["", f"Against the EKF's peer with a Magic Formula tire (`ekf-mf`, the "
-                  f"plant's tire at the friction the DYC is given): LSTM below it in {wins} "
-                  f"of 8 channels; mean Fy RMSE {fy_l:.0f} N (LSTM) against {fy_p:.0f} N."]
-    # departures
-    lines += ["", "## Path tracking, paper scene", "",
-              "| controller / estimator | max departure [m] | ratio to reference peak | "
-              "min clearance [m] | collision | left road | phase area [rad^2/s] | "
-              "max side-slip error [deg] | QP not converged |",
-              "| --- | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: |"]
-    for k, m in ps.items():
-        if m is None:
-            lines.append(f"| {k} | non-finite | | | | | | | |")
-            continue
-        lines.append(f"| {k} | {m['max_departure_m']:.2f} | {m['departure_ratio']:.2f} | "
-                     f"{m['min_obstacle_clearance_m']:.2f} | {m['collision']} | "
-                     f"{m['left_road']} | {m['phase_area_rad2_s']:.4f} | "
-                     f"{_fmt(m.get('max_beta_error_deg'))} | {m['qp_not_converged_steps']} |")
-    lines += [f"| paper 4WISD-DYC / EKF | {P['max_departure_m']['ekf']} | "
-              f"{P['departure_ratio']['ekf']} | | | | | | |",
-              f"| paper 4WISD-DYC / LSTM | {P['max_departure_m']['lstm']} | "
-              f"{P['departure_ratio']['lstm']} | | | | | | |"]
-    lines += ["", "Side-slip error: the largest |beta_hat - beta| before a stop; the EKFs have "
-              "their own vy, the LSTM and `none` the side-slip observer "
-              "(`LoopConfig.sideslip`, docs/design.md section 4); oracle is exact."]
-    if me and ml:
-        agree = ml["max_departure_m"] < me["max_departure_m"]
-        lines += ["", ("We agree with Section V-B that 4WISD-DYC tracks better with the LSTM "
-                       f"than with the EKF ({ml['max_departure_m']:.2f} m against "
-                       f"{me['max_departure_m']:.2f} m; paper 0.32 and 1.28 m).") if agree else
-                  ("We do not agree with Section V-B here: with the LSTM 4WISD-DYC departs "
-                   f"{ml['max_departure_m']:.2f} m, with the EKF {me['max_departure_m']:.2f} m "
-                   "(paper 0.32 and 1.28 m).")]
-        if me["left_road"] or me["collision"]:
-            lines.append("With the EKF our car leaves the road or hits the obstacle, which the "
-                         "paper's does not: the EKF's linear-tire lateral forces, fed to the "
-                         "DYC's lateral-moment term, are far off once slip angles grow.")
-    # noise
-    lines += ["", "## Sensor noise (Tables V, VI; eq. 58 relative error to the noise-free run)",
-              "", "| estimator | case | max departure [m] | mean rel. error Fx | "
-              "mean rel. error Fy | max side-slip error [deg] |",
-              "| --- | --- | ---: | ---: | ---: | ---: |"]
-    for est, cases in res["noise_cases"].items():
-        for case, e in cases.items():
-            m = e["metrics"]
-            if m is None:
-                lines.append(f"| {est} | {case} | non-finite | | | |")
-                continue
-            rx = np.mean(list(e["relative_error_fx"].values())) if "relative_error_fx" in e else None
-            ry = np.mean(list(e["relative_error_fy"].values())) if "relative_error_fy" in e else None
-            lines.append(f"| {est} | {case} | {m['max_departure_m']:.2f} | {_fmt(rx, 3)} | "
-                         f"{_fmt(ry, 3)} | {_fmt(m.get('max_beta_error_deg'))} |")
-    nc = res["noise_cases"]
-    if "ekf" in nc and "lstm" in nc:
-        try:
-            re_l = np.mean(list(nc["lstm"]["case2"]["relative_error_fy"].values()))
-            re_e = np.mean(list(nc["ekf"]["case2"]["relative_error_fy"].values()))
-            lines += ["", ("As in the paper (Fig. 16), the LSTM is more sensitive to noise "
-                           "than the EKF" if re_l > re_e else
-                           "Unlike the paper (Fig. 16), the LSTM is not more sensitive to noise "
-                           "than the EKF") + f" (case 2, mean Fy relative error {re_l:.3f} "
-                      f"against {re_e:.3f})."]
-        except KeyError:
-            pass
-    # sweep
-    lines += ["", "## Monte Carlo sweep (speed 40-120 km/h, obstacle 30-100 m, low-mu patch "
-              "0.1-0.85 before, over or after it, a quarter split-mu; case-1 noise for the "
-              "EKFs and the LSTM)", "",
-              "A scene is feasible when a point mass at the friction limit of the road ahead, "
-              "at constant speed, can reach the passing offset (0.3 m margin) before the "
-              "obstacle without leaving the road (controller-free, jax4wis/feasibility.py). "
-              "Runs stop when the car leaves the road; force RMSEs are over the steps "
-              "before.", "",
-              "| controller / estimator | scenes | feasible | collision (feasible) | "
-              "left road (feasible) | on road, no collision (feasible) | median max "
-              "departure (feasible) [m] | collision (all) | left road (all) |",
-              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for key, sw in res["sweep"].items():
-        s, f = sw["summary"], sw["summary"]["feasible"]
-        lines.append(f"| {key} | {s['runs']} | {f['runs']} | {_fmt(f['collision_rate'])} | "
-                     f"{_fmt(f['left_road_rate'])} | {_fmt(f['on_road_no_collision_rate'])} | "
-                     f"{_fmt(f['median_max_departure_m'])} | {_fmt(s['collision_rate'])} | "
-                     f"{_fmt(s['left_road_rate'])} |")
-    lines += ["", "Figures: fig08_ekf_forces.png, fig08b_ekf_mf_forces.png, "
-              "fig09_lstm_forces.png, fig10_steer_phase.png, "
-              "fig11_torques.png, fig12_paths.png, fig16_noise_relative_error.png, "
-              "fig17_noise_paths.png, sweep_departure.png, sweep_rates.png.", ""]
-    return "\n".join(lines)

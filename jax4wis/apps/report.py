@@ -1,0 +1,288 @@
+"""``report.md`` of ``jax4wis reproduce``: our numbers beside the paper's, and sentences
+about the paper's claims written from the results and their flags.
+
+A comparison of maximum departures means nothing once a run has left the road (a run
+stops there, so its departure stops at the edge) or hit the obstacle, so every sentence
+first reads each run's outcome (``outcome``) and says plainly when a run failed; a claim
+is said to hold only when the runs it compares both stayed on the road and cleared the
+obstacle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jax4wis.params import WHEELS
+
+#: [s] control period of the logged runs (the metrics' frozen-step counts are in these)
+DT = 0.01
+
+
+def _fmt(v, nd=2):
+    return "n/a" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+
+def outcome(m) -> str:
+    """One run's outcome in words: 'non-finite', 'hit the obstacle', 'left the road',
+    both, or 'stayed on the road and cleared the obstacle'."""
+    if m is None:
+        return "non-finite"
+    bad = [w for w, k in (("hit the obstacle", "collision"), ("left the road", "left_road"))
+           if m[k]]
+    return " and ".join(bad) if bad else "stayed on the road and cleared the obstacle"
+
+
+def clean(m) -> bool:
+    """Whether a run stayed on the road, cleared the obstacle and stayed finite."""
+    return m is not None and not (m["collision"] or m["left_road"])
+
+
+def stop_time(m, seconds):
+    """[s] when a run that left the road was stopped (None: it was not)."""
+    if m is None or not m.get("frozen_off_road_steps"):
+        return None
+    return seconds - m["frozen_off_road_steps"] * DT
+
+
+def _said(name, m, seconds):
+    """'with the EKF the car left the road (stopped at 4.2 s)' and the like."""
+    t = stop_time(m, seconds)
+    return f"with {name} the car {outcome(m)}" + (f" (stopped at {t:.1f} s)" if t else "")
+
+
+def _mean(d):
+    return float(np.mean(list(d.values())))
+
+
+def table_iii_claim(ps, P, seconds) -> list[str]:
+    """The paper's first claim: the LSTM estimates the tire forces better than the EKF
+    (Table III: lower RMSE in 6 of 8 channels)."""
+    me, ml = ps.get("4wisd-dyc/ekf"), ps.get("4wisd-dyc/lstm")
+    if me is None or ml is None:
+        return []
+    wins = sum(ml[k][w] < me[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
+    fy_l, fy_e = _mean(ml["rmse_fy_N"]), _mean(me["rmse_fy_N"])
+    holds = wins >= 5   # a majority of the channels
+    pl, pe = (_mean(dict(enumerate(P["table_iii_rmse_N"][e]["fy"]))) for e in ("lstm", "ekf"))
+    out = [f"The paper's claim that the LSTM estimates the tire forces better than the EKF "
+           f"(Table III: lower RMSE in 6 of 8 channels) {'holds' if holds else 'does not hold'}"
+           f" here: the LSTM is below the EKF in {wins} of 8 channels, mean Fy RMSE "
+           f"{fy_l:.0f} N against {fy_e:.0f} N (paper {pl:.0f} N against {pe:.0f} N)."]
+    stopped = [(n, m) for n, m in (("the EKF", me), ("the LSTM", ml))
+               if stop_time(m, seconds) is not None]
+    for n, m in stopped:
+        out.append(f"The RMSEs of {n}'s run are over its {m['rmse_steps']} steps before it "
+                   f"left the road at {stop_time(m, seconds):.1f} s.")
+    return out
+
+
+def tracking_claim(ps, seconds) -> list[str]:
+    """The paper's second claim (Section V-B): 4WISD-DYC tracks better with the LSTM
+    than with the EKF (paper 0.32 m against 1.28 m). Holds only if the LSTM run stayed
+    on the road and cleared the obstacle and departed less than the EKF run, or the EKF
+    run failed where the LSTM run did not."""
+    me, ml = ps.get("4wisd-dyc/ekf"), ps.get("4wisd-dyc/lstm")
+    if me is None or ml is None:
+        if "4wisd-dyc/ekf" in ps and "4wisd-dyc/lstm" in ps:
+            return ["The tracking claim (Section V-B) cannot be tested: a run went non-finite."]
+        return []
+    head = "The paper's claim that 4WISD-DYC tracks better with the LSTM than with the EKF"
+    dep = (f"max departure {ml['max_departure_m']:.2f} m against {me['max_departure_m']:.2f} m;"
+           " paper 0.32 m and 1.28 m")
+    if clean(ml) and clean(me):
+        verdict = "holds" if ml["max_departure_m"] < me["max_departure_m"] else "does not hold"
+        return [f"{head} {verdict} here: both runs stayed on the road and cleared the "
+                f"obstacle ({dep})."]
+    said = f"{_said('the LSTM', ml, seconds)}, {_said('the EKF', me, seconds)}"
+    if clean(ml):
+        return [f"{head} holds here: {said}."]
+    if clean(me):
+        return [f"{head} does not hold here: {said}."]
+    return [f"{head} cannot be tested here: {said} (departures of a run that left the road "
+            "stop at the edge, so they are not compared)."]
+
+
+def noise_claims(ps, nc, seconds) -> list[str]:
+    """The noise cases' outcomes per estimator, and the paper's noise claim (Fig. 16: the
+    LSTM is the more noise-sensitive estimator), read from case 2's mean Fy relative
+    error (eq. 58)."""
+    out = []
+    for est, cases in nc.items():
+        parts = []
+        for case in ("case1", "case2"):
+            m = cases.get(case, {}).get("metrics")
+            if case in cases:
+                parts.append(f"{case.replace('case', 'case ')} {outcome(m)}"
+                             + (f" ({m['max_departure_m']:.2f} m)" if m else ""))
+        if parts:
+            out.append(f"With {est.upper()} forces and sensor noise the car: "
+                       + "; ".join(parts) + ".")
+    try:
+        re_l = _mean(nc["lstm"]["case2"]["relative_error_fy"])
+        re_e = _mean(nc["ekf"]["case2"]["relative_error_fy"])
+    except KeyError:
+        return out
+    holds = re_l > re_e
+    out.append(f"The paper's claim that the LSTM is more sensitive to sensor noise than the "
+               f"EKF (Fig. 16) {'holds' if holds else 'does not hold'} here: case-2 mean Fy "
+               f"relative error {re_l:.3f} (LSTM) against {re_e:.3f} (EKF).")
+    return out
+
+
+def paper_scene_failures(ps, seconds) -> list[str]:
+    """A sentence for every paper-scene run that failed (or none)."""
+    bad = [(k, m) for k, m in ps.items() if not clean(m)]
+    if not bad:
+        return [f"Every one of the {len(ps)} paper-scene runs stayed on the road and cleared "
+                "the obstacle."]
+    return [f"On the paper scene {k} {outcome(m)}"
+            + (f" (stopped at {stop_time(m, seconds):.1f} s)" if stop_time(m, seconds) else "")
+            + "." for k, m in bad]
+
+
+def _count(rate, n):
+    return "n/a" if rate is None else f"{round(rate * n)}/{n}"
+
+
+def sweep_sentences(sweep) -> list[str]:
+    """What the sweep's feasible scenes say, in counts."""
+    out = []
+    for key, sw in sweep.items():
+        f = sw["summary"]["feasible"]
+        n = f["runs"] - f["nonfinite_runs"]
+        if n <= 0:
+            continue
+        col, off = round(f["collision_rate"] * n), round(f["left_road_rate"] * n)
+        ok = round(f["on_road_no_collision_rate"] * n)
+        out.append(f"{key}: of {n} feasible scenes, {ok} on the road and clear of the obstacle"
+                   f" ({100 * ok / n:.1f} %), {col} hit the obstacle, {off} left the road"
+                   + (f", {f['nonfinite_runs']} non-finite" if f["nonfinite_runs"] else "")
+                   + f"; median max departure {f['median_max_departure_m']:.2f} m.")
+    return out
+
+
+def _table_iii(ps, P):
+    lines = ["| estimator | " + " | ".join(f"Fx {w}" for w in WHEELS) + " | "
+             + " | ".join(f"Fy {w}" for w in WHEELS) + " | run |", "| --- |" + " ---: |" * 8
+             + " --- |"]
+    for est in ("ekf", "ekf-mf", "lstm", "none", "oracle"):
+        if f"4wisd-dyc/{est}" not in ps:
+            continue
+        m = ps[f"4wisd-dyc/{est}"]
+        if m is None:
+            lines.append(f"| {est} (ours) | non-finite run |" + " |" * 8)
+            continue
+        vals = [m["rmse_fx_N"][w] for w in WHEELS] + [m["rmse_fy_N"][w] for w in WHEELS]
+        lines.append(f"| {est} (ours) | " + " | ".join(f"{v:.0f}" for v in vals)
+                     + f" | {outcome(m)} |")
+    for est in ("ekf", "lstm"):
+        t = P["table_iii_rmse_N"][est]
+        lines.append(f"| {est} (paper) | " + " | ".join(f"{v:.1f}" for v in t["fx"] + t["fy"])
+                     + " | stayed on the road |")
+    return lines
+
+
+def _paths_table(ps, P):
+    lines = ["| controller / estimator | outcome | max departure [m] | ratio to reference "
+             "peak | min clearance [m] | phase area [rad^2/s] | max side-slip error [deg] | "
+             "QP not converged |", "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for k, m in ps.items():
+        if m is None:
+            lines.append(f"| {k} | non-finite | | | | | | |")
+            continue
+        lines.append(f"| {k} | {outcome(m)} | {m['max_departure_m']:.2f} | "
+                     f"{m['departure_ratio']:.2f} | {m['min_obstacle_clearance_m']:.2f} | "
+                     f"{m['phase_area_rad2_s']:.4f} | {_fmt(m.get('max_beta_error_deg'))} | "
+                     f"{m['qp_not_converged_steps']} |")
+    for e in ("ekf", "lstm"):
+        lines.append(f"| paper 4WISD-DYC / {e.upper()} | stayed on the road | "
+                     f"{P['max_departure_m'][e]} | {P['departure_ratio'][e]} | | | | |")
+    return lines
+
+
+def _noise_table(nc):
+    lines = ["| estimator | case | outcome | max departure [m] | mean rel. error Fx | "
+             "mean rel. error Fy | max side-slip error [deg] |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: |"]
+    for est, cases in nc.items():
+        for case, e in cases.items():
+            m = e["metrics"]
+            if m is None:
+                lines.append(f"| {est} | {case} | non-finite | | | | |")
+                continue
+            rx = _mean(e["relative_error_fx"]) if "relative_error_fx" in e else None
+            ry = _mean(e["relative_error_fy"]) if "relative_error_fy" in e else None
+            lines.append(f"| {est} | {case} | {outcome(m)} | {m['max_departure_m']:.2f} | "
+                         f"{_fmt(rx, 3)} | {_fmt(ry, 3)} | "
+                         f"{_fmt(m.get('max_beta_error_deg'))} |")
+    return lines
+
+
+def _sweep_table(sweep):
+    lines = ["| controller / estimator | scenes | feasible | collision (feasible) | "
+             "left road (feasible) | on road, no collision (feasible) | median max "
+             "departure (feasible) [m] | collision (all) | left road (all) |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for key, sw in sweep.items():
+        s, f = sw["summary"], sw["summary"]["feasible"]
+        nf, na = f["runs"] - f["nonfinite_runs"], s["runs"] - s["nonfinite_runs"]
+        lines.append(f"| {key} | {s['runs']} | {f['runs']} | {_count(f['collision_rate'], nf)} | "
+                     f"{_count(f['left_road_rate'], nf)} | "
+                     f"{_count(f['on_road_no_collision_rate'], nf)} | "
+                     f"{_fmt(f['median_max_departure_m'])} | {_count(s['collision_rate'], na)} | "
+                     f"{_count(s['left_road_rate'], na)} |")
+    return lines
+
+
+def report(res, figures=()) -> str:
+    """report.md from the results dict (``reproduce.run``'s) and the figures written
+    (``plots.reproduce_figures``'s list of {file, title, paper}), each embedded."""
+    P, ps, nc = res["paper"], res["paper_scene"], res["noise_cases"]
+    seconds = res["config"]["seconds"]
+    lstm = res.get("lstm") or {}
+    lines = ["# jax4wis reproduce: report", "",
+             "Paper: Lim et al., path tracking with 4WIS MPC + DYC and LSTM/EKF tire-force "
+             "estimators on a mu 0.85 -> 0.2 -> 0.85 road (CarSim). Ours: our own truth plant "
+             "(jax4wis/vehicle.py), the settings in results.json `config`. Our numbers will "
+             "not equal the paper's; they are what we measured. A run stops when the car "
+             "leaves the road: its departure then stops at the edge and its force RMSEs are "
+             "over the steps before the stop.", ""]
+    if lstm:
+        lines += [f"LSTM: {lstm.get('source', '?')} ({lstm.get('path', '')}); one trained "
+                  "network is one sample.", ""]
+    lines += ["## The paper's claims", ""]
+    claims = (table_iii_claim(ps, P, seconds) + tracking_claim(ps, seconds)
+              + noise_claims(ps, nc, seconds))
+    lines += [f"- {c}" for c in claims or ["(the EKF and LSTM runs were not made)"]]
+    lines += ["", "## Tire-force RMSE [N], paper scene, 4WISD-DYC (Table III)", ""]
+    lines += _table_iii(ps, P)
+    mp, ml = ps.get("4wisd-dyc/ekf-mf"), ps.get("4wisd-dyc/lstm")
+    if mp and ml:
+        wins = sum(ml[k][w] < mp[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
+        lines += ["", f"Against the EKF's peer with a Magic Formula tire (`ekf-mf`, the "
+                  f"plant's tire at the friction the DYC is given, here the true one): the "
+                  f"LSTM is below it in {wins} of 8 channels; mean Fy RMSE "
+                  f"{_mean(ml['rmse_fy_N']):.0f} N (LSTM) against {_mean(mp['rmse_fy_N']):.0f} N."]
+    lines += ["", "## Path tracking, paper scene", ""] + _paths_table(ps, P)
+    lines += ["", *paper_scene_failures(ps, seconds), "",
+              "Side-slip error: the largest |beta_hat - beta| before a stop; the EKFs have "
+              "their own vy, the LSTM and `none` the side-slip observer "
+              "(`LoopConfig.sideslip`, docs/design.md section 4); oracle is exact."]
+    lines += ["", "## Sensor noise (Tables V, VI; eq. 58 relative error to the noise-free run)",
+              ""] + _noise_table(nc) + [""]
+    lines += ["## Monte Carlo sweep (speed 40-120 km/h, obstacle 30-100 m, low-mu patch "
+              "0.1-0.85 before, over or after it, a quarter split-mu; case-1 noise for the "
+              "EKFs and the LSTM)", "",
+              "A scene is feasible when a point mass at the friction limit of the road ahead, "
+              "at constant speed, can reach the passing offset (0.3 m margin) before the "
+              "obstacle without leaving the road (controller-free, jax4wis/feasibility.py). "
+              "Counts are runs out of the finite ones.", ""] if res["sweep"] else []
+    if res["sweep"]:
+        lines += _sweep_table(res["sweep"]) + [""]
+        lines += [f"- {s}" for s in sweep_sentences(res["sweep"])]
+    if figures:
+        lines += ["", "## Figures", ""]
+        for f in figures:
+            tag = f"{f['paper']} analogue: " if f.get("paper") else ""
+            lines += [f"**{tag}{f['title']}**", "", f"![{f['title']}]({f['file']})", ""]
+    return "\n".join(lines).replace("\n\n\n", "\n\n") + "\n"

@@ -1,0 +1,95 @@
+"""report.md's sentences on synthetic results: a run that left the road or hit the
+obstacle is said so and never counted as agreeing with the paper; counts and figures."""
+
+import copy
+
+from jax4wis.apps import report as rp
+from jax4wis.apps.reproduce import PAPER
+from jax4wis.params import WHEELS
+
+
+def _m(dep=0.3, left=False, hit=False, fy=200.0, fx=100.0, frozen=0):
+    return {"collision": hit, "left_road": left, "max_departure_m": dep,
+            "departure_ratio": dep / 4.0, "min_obstacle_clearance_m": 0.6,
+            "phase_area_rad2_s": 0.02, "max_beta_error_deg": 0.5,
+            "qp_not_converged_steps": 0, "frozen_off_road_steps": frozen,
+            "rmse_steps": 1000 - frozen, "rmse_fx_N": dict.fromkeys(WHEELS, fx),
+            "rmse_fy_N": dict.fromkeys(WHEELS, fy)}
+
+
+def _res(lstm, ekf, noise=None, sweep=None):
+    return {"paper": PAPER, "config": {"seconds": 10.0}, "lstm": {"source": "shipped"},
+            "paper_scene": {"4wisd-dyc/oracle": _m(0.2, fy=0.0, fx=0.0),
+                            "4wisd-dyc/ekf": ekf, "4wisd-dyc/lstm": lstm},
+            "noise_cases": noise or {}, "sweep": sweep or {}}
+
+
+def _tracking(res):
+    return " ".join(rp.tracking_claim(res["paper_scene"], 10.0))
+
+
+def test_a_run_that_left_the_road_is_never_called_agreeing():
+    # the LSTM run departs less only because it stopped at the edge
+    res = _res(lstm=_m(0.1, left=True, frozen=600), ekf=_m(0.5))
+    s = _tracking(res)
+    assert "does not hold" in s and "left the road (stopped at 4.0 s)" in s
+    text = rp.report(res)
+    assert "left the road" in text and "holds here: both" not in text
+
+
+def test_tracking_claim_on_clean_and_failed_runs():
+    assert "holds here: both runs stayed" in _tracking(_res(_m(0.2), _m(0.5)))
+    assert "does not hold here: both" in _tracking(_res(_m(0.6), _m(0.5)))
+    s = _tracking(_res(_m(0.2), _m(0.1, hit=True)))
+    assert s.split(":")[0].endswith("holds here") and "EKF the car hit the obstacle" in s
+    s = _tracking(_res(_m(0.1, hit=True), _m(0.1, left=True, frozen=100)))
+    assert "cannot be tested" in s and "not compared" in s
+    assert "non-finite" in _tracking(_res(None, _m(0.5)))
+
+
+def test_table_iii_claim_counts_channels_and_says_when_rmse_stops():
+    ps = _res(lstm=_m(fy=150.0, fx=120.0), ekf=_m(fy=300.0, fx=100.0, left=True,
+                                                  frozen=250))["paper_scene"]
+    s = rp.table_iii_claim(ps, PAPER, 10.0)
+    # Fy lower on 4 wheels, Fx higher on 4: 4 of 8 is not a majority
+    assert "does not hold" in s[0] and "4 of 8" in s[0] and "150 N against 300 N" in s[0]
+    assert "paper 243 N against 741 N" in s[0]
+    assert "750 steps before it left the road at 7.5 s" in s[1]
+    ps["4wisd-dyc/lstm"]["rmse_fx_N"]["FL"] = 50.0
+    assert "holds here" in rp.table_iii_claim(ps, PAPER, 10.0)[0]
+
+
+def test_noise_claim_and_outcomes():
+    def case(dep, rel, left=False):
+        return {"metrics": _m(dep, left=left), "relative_error_fx": dict.fromkeys(WHEELS, rel),
+                "relative_error_fy": dict.fromkeys(WHEELS, rel)}
+    noise = {"ekf": {"case1": case(0.4, 0.5), "case2": case(0.5, 0.9, left=True)},
+             "lstm": {"case1": case(0.2, 0.1), "case2": case(0.3, 0.2)}}
+    s = rp.noise_claims({}, noise, 10.0)
+    assert "case 2 left the road" in s[0] and "case 1 stayed on the road" in s[0]
+    assert "does not hold here: case-2 mean Fy relative error 0.200 (LSTM) against 0.900" in s[-1]
+    noise["lstm"]["case2"] = case(0.3, 1.5)
+    assert " holds here" in rp.noise_claims({}, noise, 10.0)[-1]
+
+
+def test_sweep_counts_and_every_figure_embedded():
+    feas = {"runs": 20, "nonfinite_runs": 0, "collision_rate": 0.1, "left_road_rate": 0.05,
+            "on_road_no_collision_rate": 0.85, "median_max_departure_m": 0.21}
+    sweep = {"4wisd-dyc/oracle": {"summary": {**copy.deepcopy(feas), "runs": 24,
+                                              "feasible": feas}}}
+    figs = [{"file": "fig12_paths.png", "title": "paths", "paper": "Fig. 12"},
+            {"file": "yaw_rate.png", "title": "yaw rate", "paper": ""}]
+    text = rp.report(_res(_m(0.2), _m(0.5), sweep=sweep), figs)
+    assert "of 20 feasible scenes, 17 on the road and clear of the obstacle (85.0 %), " \
+           "2 hit the obstacle, 1 left the road" in text
+    assert "| 2/20 | 1/20 | 17/20 |" in text
+    assert "![paths](fig12_paths.png)" in text and "![yaw rate](yaw_rate.png)" in text
+    assert "Fig. 12 analogue" in text
+
+
+def test_paper_scene_failures_list_every_failed_run():
+    ps = {"fws/ekf": _m(left=True, frozen=300), "4wis/ekf": _m(hit=True), "4wis/lstm": _m()}
+    s = rp.paper_scene_failures(ps, 10.0)
+    assert s == ["On the paper scene fws/ekf left the road (stopped at 7.0 s).",
+                 "On the paper scene 4wis/ekf hit the obstacle."]
+    assert "Every one of the 1" in rp.paper_scene_failures({"a": _m()}, 10.0)[0]

@@ -96,4 +96,7 @@ def compute(log, scene: apf.Scene, speed, params, dt, seconds):
         "steer_effort_rms_deg_s": float(np.rad2deg(np.sqrt(np.mean(steer_rate**2)))),
         "torque_effort_rms_Nm": float(np.sqrt(np.mean(g["torque"] ** 2))),
         "final_speed_kmh": float(g["vx"][-1] * 3.6),
+        # toe (left minus right steer) of the axle with more of it, at the last step
+        "final_toe_deg": float(np.rad2deg(np.max(np.abs(g["delta"][-1, 0::2]
+                                                        - g["delta"][-1, 1::2])))),
     }

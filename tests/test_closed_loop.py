@@ -54,6 +54,9 @@ def test_metrics_rederived_from_the_log(straight_runs):
     np.testing.assert_allclose(m["max_departure_m"], dep, rtol=1e-12)
     assert m["rmse_fx_N"]["FL"] == 0.0 and not m["collision"] and not m["left_road"]
     assert m["qp_not_converged_steps"] == 0
+    d = np.rad2deg(np.asarray(g.delta[-1], np.float64))   # FL FR RL RR
+    np.testing.assert_allclose(m["final_toe_deg"], max(abs(d[0] - d[1]), abs(d[2] - d[3])),
+                               rtol=1e-12, atol=1e-12)
 
 
 def test_hull_area_matches_scipy():

@@ -93,3 +93,40 @@ def test_paper_scene_failures_list_every_failed_run():
     assert s == ["On the paper scene fws/ekf left the road (stopped at 7.0 s).",
                  "On the paper scene 4wis/ekf hit the obstacle."]
     assert "Every one of the 1" in rp.paper_scene_failures({"a": _m()}, 10.0)[0]
+
+
+def test_claims_over_seeds_count_each_network_and_the_table_gives_median_and_range():
+    from jax4wis.apps import reproduce
+
+    lstms = [_m(0.2, fy=150.0, fx=50.0), _m(0.1, left=True, frozen=500, fy=900.0),
+             _m(0.3, fy=120.0, fx=60.0)]
+    seeds = [{"paper": m, "noise": {1: _m(0.4), 2: _m(0.5, fy=2 * m["rmse_fy_N"]["FL"])},
+              "sweep": [m, _m(0.2)]} for m in lstms]
+    specs, labels = [{"mu_low": 0.3}, {"mu_low": 0.5}], [{"feasible": True}] * 2
+    sd = reproduce.over_seeds(seeds, specs, labels)
+    o = sd["over_seeds"]
+    assert o["paper_scene"]["max_departure_m"] == {"median": 0.2, "min": 0.1, "max": 0.3,
+                                                   "n": 3}
+    assert o["paper_scene"]["failed_runs"] == 1
+    assert o["paper_scene"]["rmse_fy_N"]["RR"]["median"] == 150.0
+    # case 2's Fy RMSE doubles the seed's noise-free one: relative error 1 for each
+    assert o["noise_cases"]["case2"]["mean_relative_error_fy"]["median"] == 1.0
+    assert o["sweep_feasible"]["left_road_rate"] == {"median": 0.0, "min": 0.0, "max": 0.5,
+                                                      "n": 3}
+    assert reproduce.median_index(lstms) == 2   # the failed run ranks last: 0.2, 0.3, fail
+    res = _res(lstm=lstms[2], ekf=_m(0.25, fy=300.0, fx=100.0))
+    res["lstm"] = {"source": "trained", "seeds": [0, 1, 2], "representative": 2}
+    res["lstm_seeds"] = sd
+    res["noise_cases"] = {"ekf": {"case2": {"metrics": _m(0.4),
+                                            "relative_error_fx": dict.fromkeys(WHEELS, 0.5),
+                                            "relative_error_fy": dict.fromkeys(WHEELS, 0.5)}}}
+    s = " ".join(rp.seed_claims(res))
+    # Table III: seeds 0 and 2 beat the EKF in all 8 channels, seed 1 in 4 (Fx only)
+    assert "Table III claim holds for 2 of 3 (holds over seeds)" in s
+    # tracking: seed 0 0.2 < 0.25 holds; seed 1 left the road: does not; seed 2 0.3: not
+    assert "tracking claim holds for 1 of 3, does not for 2" in s and "does not hold over" in s
+    assert "noise claim (the LSTM more sensitive than the EKF) holds for 3 of 3" in s
+    text = rp.report(res)
+    assert "| paper scene: max departure [m] | 0.20 [0.10-0.30] |" in text
+    assert "| paper scene: runs that left the road or hit the obstacle | 1 of 3 |" in text
+    assert "median network (by paper-scene departure; seed 2)" in text

@@ -17,11 +17,41 @@ TINY = reproduce.ReproduceConfig(seconds=0.3, sweep=2, pretrained=True,
                                  controllers=("4wisd-dyc",), estimators=("oracle", "lstm"))
 
 
+def _three_lstms(cfg, out_dir, progress, log):
+    """The LSTM stage with three networks (the shipped one scaled by 1, 0.9 and 1.1)
+    instead of three trainings: what reproduce does with lstm_seeds=3, minus training."""
+    import jax
+
+    from jax4wis import lstm
+
+    est = lstm.load(lstm.DEFAULT_WEIGHTS)[0]
+    ests = [jax.tree.map(lambda v, f=f: v * f, est) for f in (1.0, 0.9, 1.1)]
+    return ests, {"source": "shipped, scaled (a test)", "seeds": [0, 1, 2]}
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
+    """The tiny study with three LSTMs (every test of this module sees the patch)."""
+    mp = pytest.MonkeyPatch()
+    mp.setattr(reproduce, "_lstm", _three_lstms)
     out = tmp_path_factory.mktemp("rep") / "a"
     reproduce.run(str(out), TINY, progress=False, log=lambda m: None)
-    return out
+    yield out
+    mp.undo()
+
+
+def test_every_lstm_runs_and_the_tables_show_the_median_one(tiny):
+    res = json.loads((tiny / "results.json").read_text())
+    per = res["lstm_seeds"]["per_seed"]
+    assert len(per) == 3 and len({p["paper_scene"]["max_departure_m"] for p in per}) == 3
+    rep = res["lstm"]["representative"]
+    deps = [p["paper_scene"]["max_departure_m"] for p in per]
+    assert deps[rep] == sorted(deps)[1]
+    assert res["paper_scene"]["4wisd-dyc/lstm"] == per[rep]["paper_scene"]
+    assert res["noise_cases"]["lstm"] == per[rep]["noise_cases"]
+    assert res["lstm_seeds"]["over_seeds"]["paper_scene"]["max_departure_m"]["median"] == deps[rep]
+    text = (tiny / "report.md").read_text()
+    assert "The LSTM over 3 training seeds (median [min-max])" in text
 
 
 def test_tiny_reproduce_writes_everything(tiny):

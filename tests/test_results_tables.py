@@ -82,7 +82,7 @@ def test_generated_blocks_are_up_to_date():
 
     for page in tables.PAGES:
         text = (ROOT / page).read_text()
-        assert "<!-- generated:" in text, page
+        assert tables.blocks_in(text) == tables.PAGE_BLOCKS[page], page
         assert tables.render(text, RES) == text, f"{page} is stale: python -m jax4wis.apps.tables"
     with pytest.raises(ValueError, match="unknown generated block"):
         tables.render("<!-- generated: nope -->\n<!-- /generated -->", RES)

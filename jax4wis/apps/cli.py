@@ -279,6 +279,10 @@ def _build_parser():
                    help="tune the LSTM by this many GP-EI trials first (default 0; --full 100)")
     r.add_argument("--pretrained", action="store_true",
                    help="use the shipped LSTM instead of training one")
+    r.add_argument("--lstm-seeds", type=int, default=3, metavar="N",
+                   help="train N LSTMs with training seeds seed..seed+N-1 on the same data "
+                   "(default 3; one trained network is one sample): the report gives their "
+                   "median and range; ignored with --pretrained or --bo-trials")
     r.add_argument("--sweep", type=int, default=None,
                    help="sweep scenarios per estimator (default 256; --full 1024)")
     r.add_argument("--seconds", type=_duration(), default=10.0,
@@ -466,8 +470,10 @@ def _cmd_reproduce(a):
     _host_devices(a.host_devices)
     from jax4wis.apps import reproduce
 
+    if a.lstm_seeds < 1:
+        raise UsageError(f"--lstm-seeds must be >= 1, got {a.lstm_seeds}")
     kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed,
-          "all_pairs": a.all_pairs}
+          "all_pairs": a.all_pairs, "lstm_seeds": a.lstm_seeds}
     if a.sweep is not None:
         if a.sweep < 0:
             raise UsageError(f"--sweep must be >= 0, got {a.sweep}")

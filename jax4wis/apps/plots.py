@@ -74,12 +74,16 @@ def _layout(fig):
     w, h = fig.get_size_inches()
     axes = [a for a in fig.axes if a.get_subplotspec() is not None]
     nr, nc = axes[0].get_subplotspec().get_gridspec().get_geometry()
-    right = 0.3
+    right, wgap = 0.3, 1.0
     for a in axes:
         leg = a.get_legend()
         if leg is not None:
-            right = max(right, 0.75 + CHAR_IN * max(len(t.get_text()) for t in leg.get_texts()))
-    aw = max((w - 1.0 - right - (nc - 1) * 1.0) / nc, 0.5)
+            need = 0.75 + CHAR_IN * max(len(t.get_text()) for t in leg.get_texts())
+            if a.get_subplotspec().is_last_col():
+                right = max(right, need)
+            else:
+                wgap = max(wgap, 1.0 + need)
+    aw = max((w - 1.0 - right - (nc - 1) * wgap) / nc, 0.5)
     lines = max([_wrap(a.title, aw) for a in axes] + [0])
     title = 0.1 + 0.24 * lines
     sup = 0.0 if fig._suptitle is None else 0.26 * _wrap(fig._suptitle, w - 0.4)
@@ -91,7 +95,7 @@ def _layout(fig):
     hgap = title + (0.6 if inner else 0.1)
     ah = max((h - top - bottom - (nr - 1) * hgap) / nr, 0.5)
     fig.subplots_adjust(left=1.0 / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
-                        wspace=1.0 / aw, hspace=hgap / ah)
+                        wspace=wgap / aw, hspace=hgap / ah)
 
 
 def _wrap(text, width_in):
@@ -411,7 +415,7 @@ def _force_grid(plt, runs, suptitle, out_dir, name):
             for j, (g, lab, color, ls) in enumerate(runs):
                 t, f, fh = _ts(g, kind, kind + "_hat")
                 true = TRUE if j == 0 else {"color": "0.4", "lw": 0.8}
-                a.plot(t, f[:, i] / 1e3, ls=ls, **true,
+                a.plot(t, f[:, i] / 1e3, ls=ls, zorder=3, **true,
                        label="true (plant)" if len(runs) == 1 else f"true ({lab})")
                 a.plot(t, fh[:, i] / 1e3, color=color, ls=ls, lw=0.9,
                        label=f"estimated ({lab})")
@@ -521,7 +525,7 @@ def _fig_torques(plt, gs, out):
         g = gs[f"4wisd-dyc/{e}"]
         _wheels(ax[0, i], g, "torque", lambda v: v)
         _mark_stop(ax[0, i], g)
-        ax[0, i].set(title=f"({'ab'[i] if i < 2 else i}) 4WISD-DYC / {e.upper()}: wheel torques",
+        ax[0, i].set(title=f"({'abcde'[i]}) 4WISD-DYC / {e.upper()}: wheel torques",
                      xlabel="t [s]", ylabel="motor torque [N m]")
         ax[0, i].grid(alpha=0.3)
     _fig_legend(fig, ax)
@@ -706,7 +710,7 @@ def _style(key):
 def _fig_rates(plt, sw, field, bins, xlabel, out, name, what):
     keys = _order(sw)
     data = {k: _feasible(sw[k]["runs"]) for k in keys}
-    fig, ax = _fig(plt, 3, 1, figsize=(max(10, 1.1 * len(bins) * len(keys) + 3), 10),
+    fig, ax = _fig(plt, 3, 1, figsize=(min(18, max(10, 0.3 * len(bins) * len(keys) + 4)), 10),
                    sharex=True)
     width = 0.8 / len(keys)
     for row, (rk, rlab) in enumerate(RATES):
@@ -795,9 +799,10 @@ def _scene_txt(scen):
 def _paper_scene(res):
     """The paper scene of ``reproduce`` and its APF reference (a short JAX run)."""
     from jax4wis import metrics, scenarios
+    from jax4wis.apps.reproduce import PLANNER
 
     cfg = res.get("config") or {}
-    scen = scenarios.paper_scenario(planner=cfg.get("planner", "oracle"))
+    scen = scenarios.paper_scenario(planner=cfg.get("planner", PLANNER))
     return scen, metrics.reference_path(scen.scene, float(scen.speed),
                                         float(cfg.get("seconds", 10.0)))
 
@@ -815,7 +820,7 @@ def reproduce_figures(traj, res, out_dir, scen=None, ref=None):
     gs = {k: _g(v) for k, v in traj.items()}
     if scen is None or ref is None:
         s, r = _paper_scene(res) if any(k.startswith("4wisd-dyc/") for k in gs) else (None, None)
-        scen, ref = scen or s, ref if ref is not None else r
+        scen, ref = (s if scen is None else scen), (r if ref is None else ref)
     txt = _scene_txt(scen) if scen is not None else "paper scene"
     figs = _fig_forces(plt, gs, out_dir, txt)
     figs += _fig_steer_phase(plt, gs, out_dir) + _fig_torques(plt, gs, out_dir)

@@ -54,13 +54,29 @@ def _mean(d):
     return float(np.mean(list(d.values())))
 
 
+def _wins(ml, me):
+    """Channels (of 8) where the LSTM's RMSE is below the EKF's."""
+    return sum(ml[k][w] < me[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
+
+
+def tracking_verdict(ml, me) -> str:
+    """'holds', 'does not hold' or 'cannot be tested' (``tracking_claim``)."""
+    if ml is None or me is None:
+        return "cannot be tested"
+    if clean(ml) and clean(me):
+        return "holds" if ml["max_departure_m"] < me["max_departure_m"] else "does not hold"
+    if clean(ml):
+        return "holds"
+    return "does not hold" if clean(me) else "cannot be tested"
+
+
 def table_iii_claim(ps, P, seconds) -> list[str]:
     """The paper's first claim: the LSTM estimates the tire forces better than the EKF
     (Table III: lower RMSE in 6 of 8 channels)."""
     me, ml = ps.get("4wisd-dyc/ekf"), ps.get("4wisd-dyc/lstm")
     if me is None or ml is None:
         return []
-    wins = sum(ml[k][w] < me[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
+    wins = _wins(ml, me)
     fy_l, fy_e = _mean(ml["rmse_fy_N"]), _mean(me["rmse_fy_N"])
     holds = wins >= 5   # a majority of the channels
     pl, pe = (_mean(dict(enumerate(P["table_iii_rmse_N"][e]["fy"]))) for e in ("lstm", "ekf"))
@@ -89,17 +105,14 @@ def tracking_claim(ps, seconds) -> list[str]:
     head = "The paper's claim that 4WISD-DYC tracks better with the LSTM than with the EKF"
     dep = (f"max departure {ml['max_departure_m']:.2f} m against {me['max_departure_m']:.2f} m;"
            " paper 0.32 m and 1.28 m")
+    verdict = tracking_verdict(ml, me)
     if clean(ml) and clean(me):
-        verdict = "holds" if ml["max_departure_m"] < me["max_departure_m"] else "does not hold"
         return [f"{head} {verdict} here: both runs stayed on the road and cleared the "
                 f"obstacle ({dep})."]
     said = f"{_said('the LSTM', ml, seconds)}, {_said('the EKF', me, seconds)}"
-    if clean(ml):
-        return [f"{head} holds here: {said}."]
-    if clean(me):
-        return [f"{head} does not hold here: {said}."]
-    return [f"{head} cannot be tested here: {said} (departures of a run that left the road "
-            "stop at the edge, so they are not compared)."]
+    return [f"{head} {verdict} here: {said}"
+            + (" (departures of a run that left the road stop at the edge, so they are not "
+               "compared)." if verdict == "cannot be tested" else ".")]
 
 
 def noise_claims(ps, nc, seconds) -> list[str]:
@@ -127,6 +140,72 @@ def noise_claims(ps, nc, seconds) -> list[str]:
                f"EKF (Fig. 16) {'holds' if holds else 'does not hold'} here: case-2 mean Fy "
                f"relative error {re_l:.3f} (LSTM) against {re_e:.3f} (EKF).")
     return out
+
+
+def _sp(d, nd=2, unit=""):
+    """'0.31 [0.25-0.40]' of a ``reproduce.spread`` dict."""
+    if d is None:
+        return "n/a"
+    return f"{d['median']:.{nd}f}{unit} [{d['min']:.{nd}f}-{d['max']:.{nd}f}]"
+
+
+def seed_claims(res) -> list[str]:
+    """The paper's three claims judged for each trained LSTM, and the verdict of the
+    median: a claim holds over seeds when it holds for more than half of them."""
+    sd = res.get("lstm_seeds")
+    me = res["paper_scene"].get("4wisd-dyc/ekf")
+    if not sd or me is None:
+        return []
+    per = sd["per_seed"]
+    n = len(per)
+    t3 = [p["paper_scene"] is not None and _wins(p["paper_scene"], me) >= 5 for p in per]
+    tr = [tracking_verdict(p["paper_scene"], me) for p in per]
+    out = [f"Over the {n} trained LSTMs (training seeds {res['lstm'].get('seeds')}): the "
+           f"Table III claim holds for {sum(t3)} of {n} "
+           f"({'holds' if 2 * sum(t3) > n else 'does not hold'} over seeds); the tracking "
+           f"claim holds for {tr.count('holds')} of {n}, does not for "
+           f"{tr.count('does not hold')}, cannot be tested for {tr.count('cannot be tested')} "
+           f"({'holds' if 2 * tr.count('holds') > n else 'does not hold'} over seeds)."]
+    ne = res["noise_cases"].get("ekf", {}).get("case2", {}).get("relative_error_fy")
+    if ne:
+        rl = [p["noise_cases"].get("case2", {}).get("relative_error_fy") for p in per]
+        nz = [r is not None and _mean(r) > _mean(ne) for r in rl]
+        out.append(f"The noise claim (the LSTM more sensitive than the EKF) holds for "
+                   f"{sum(nz)} of {n} ({'holds' if 2 * sum(nz) > n else 'does not hold'} over "
+                   "seeds).")
+    return out
+
+
+def seeds_table(res) -> list[str]:
+    """Median [min-max] over the trained LSTMs of the paper-scene, noise and sweep numbers."""
+    sd = res.get("lstm_seeds")
+    if not sd:
+        return []
+    o = sd["over_seeds"]
+    p, n = o["paper_scene"], len(sd["per_seed"])
+    lines = [f"## The LSTM over {n} training seeds (median [min-max])", "",
+             "| quantity | LSTM |", "| --- | --- |",
+             f"| paper scene: max departure [m] | {_sp(p['max_departure_m'])} |",
+             f"| paper scene: runs that left the road or hit the obstacle | "
+             f"{p['failed_runs']} of {n} |",
+             f"| paper scene: max side-slip error [deg] | {_sp(p['max_beta_error_deg'])} |"]
+    for f, name in (("rmse_fx_N", "Fx"), ("rmse_fy_N", "Fy")):
+        for w in WHEELS:
+            lines.append(f"| paper scene: {name} RMSE {w} [N] | {_sp(p[f][w], 0)} |")
+    for case, c in o["noise_cases"].items():
+        lines += [f"| {case}: max departure [m] | {_sp(c['max_departure_m'])} |",
+                  f"| {case}: runs that left the road or hit the obstacle | "
+                  f"{c['failed_runs']} of {n} |",
+                  f"| {case}: mean Fy relative error | {_sp(c['mean_relative_error_fy'], 3)} |"]
+    names = {"on_road_no_collision_rate": "on road, no collision",
+             "collision_rate": "collision", "left_road_rate": "left road",
+             "median_max_departure_m": "median max departure [m]"}
+    for k, v in o["sweep_feasible"].items():
+        lines.append(f"| sweep, feasible (case 1): {names[k]} | {_sp(v, 3)} |")
+    rep = res["lstm"].get("representative")
+    lines += ["", f"The other tables and the figures show the median network (by paper-scene "
+              f"departure; seed {res['lstm']['seeds'][rep]})." if rep is not None else ""]
+    return lines
 
 
 def paper_scene_failures(ps, seconds) -> list[str]:
@@ -248,12 +327,19 @@ def report(res, figures=()) -> str:
              "leaves the road: its departure then stops at the edge and its force RMSEs are "
              "over the steps before the stop.", ""]
     if lstm:
-        lines += [f"LSTM: {lstm.get('source', '?')} ({lstm.get('path', '')}); one trained "
-                  "network is one sample.", ""]
+        n = len(lstm.get("seeds") or [None])
+        lines += [f"LSTM: {lstm.get('source', '?')}" + (f" ({lstm['path']})" if "path" in lstm
+                                                        else "")
+                  + ("; one trained network is one sample." if n == 1 else
+                     f"; {n} networks trained with different seeds: the claims below are "
+                     "judged on each, and the other tables show the median one."), ""]
     lines += ["## The paper's claims", ""]
     claims = (table_iii_claim(ps, P, seconds) + tracking_claim(ps, seconds)
               + noise_claims(ps, nc, seconds))
+    claims += seed_claims(res)
     lines += [f"- {c}" for c in claims or ["(the EKF and LSTM runs were not made)"]]
+    if res.get("lstm_seeds"):
+        lines += ["", *seeds_table(res)]
     lines += ["", "## Tire-force RMSE [N], paper scene, 4WISD-DYC (Table III)", ""]
     lines += _table_iii(ps, P)
     mp, ml = ps.get("4wisd-dyc/ekf-mf"), ps.get("4wisd-dyc/lstm")

@@ -47,7 +47,7 @@ import numpy as np
 
 from jax4wis import closed_loop, dyc, feasibility, metrics, mpc, scenarios, sharding, units
 from jax4wis.apps.report import report
-from jax4wis.params import VehicleParams
+from jax4wis.params import WHEELS, VehicleParams
 
 ESTIMATORS = ("none", "ekf", "ekf-mf", "lstm", "oracle")
 #: the estimators that get sensor noise (the paper's two, and the EKF's peer)
@@ -74,6 +74,9 @@ class ReproduceConfig:
       bo_trials, bo_space: > 0 tunes the LSTM's eight hyperparameters by GP-EI
         (``jax4wis.apps.tune_lstm``, space "quick" or "paper") and uses the best trial's estimator.
       pretrained: use the shipped LSTM instead of training one.
+      lstm_seeds: LSTMs trained (training seeds ``seed`` + 0, 1, ...; one data set): each
+        runs the LSTM stage, the report gives their median and range and the figures
+        show the median one (``median_index``); one with ``pretrained`` or ``bo_trials``.
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
       all_pairs: fws and 4wis on the paper scene with every estimator, not only with
@@ -90,6 +93,7 @@ class ReproduceConfig:
     bo_trials: int = 0
     bo_space: str = "quick"
     pretrained: bool = False
+    lstm_seeds: int = 3
     controllers: tuple = closed_loop.CONTROLLERS
     estimators: tuple = ESTIMATORS
     all_pairs: bool = False
@@ -98,8 +102,9 @@ class ReproduceConfig:
     def __post_init__(self):
         if not self.seconds >= 0.05:
             raise ValueError(f"seconds: at least 0.05, got {self.seconds}")
-        if self.sweep < 0 or self.data_scenarios < 1 or self.epochs < 1:
-            raise ValueError("sweep >= 0, data_scenarios >= 1 and epochs >= 1 required")
+        if self.sweep < 0 or self.data_scenarios < 1 or self.epochs < 1 or self.lstm_seeds < 1:
+            raise ValueError("sweep >= 0, data_scenarios >= 1, epochs >= 1 and lstm_seeds >= 1 "
+                             "required")
         bad = [c for c in self.controllers if c not in closed_loop.CONTROLLERS]
         bad += [e for e in self.estimators if e not in ESTIMATORS]
         if bad or "4wisd-dyc" not in self.controllers:
@@ -226,7 +231,7 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
 
     if cfg.pretrained:
         est, _ = lstm.load(lstm.DEFAULT_WEIGHTS)
-        return est, {"source": "shipped", "path": "jax4wis/weights/lstm"}
+        return [est], {"source": "shipped", "path": "jax4wis/weights/lstm", "seeds": [None]}
     data = os.path.join(out_dir, "lstm-data")
     os.makedirs(data, exist_ok=True)
     if not os.path.isfile(os.path.join(data, "metadata.json")):
@@ -245,19 +250,30 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
         if s.get("best_trial") is None:
             raise RuntimeError("every tuning trial failed; see lstm-tune/summary.json")
         est, _ = lstm.load(os.path.join(out_dir, "lstm-tune", "best"))
-        return est, {"source": "tuned", "path": "lstm-tune (in the output folder)",
+        return [est], {"source": "tuned", "seeds": [cfg.seed], "path": "lstm-tune (in the output folder)",
                      "best_params": s["best_params"],
                      "best_val_rmse_N": s["best_value_val_rmse_N"], "trials": s["trials"],
                      "failed_trials": s["failed"]}
-    tcfg = training.TrainConfig(max_epochs=cfg.epochs, seed=cfg.seed)
-    log(f"training the LSTM: {cfg.epochs} epochs")
-    run = os.path.join(out_dir, "lstm-run")
-    summary = training.train(data, run, tcfg, resume=True, progress=progress)
-    est, _ = lstm.load(os.path.join(run, "best"))
-    return est, {"source": "trained", "path": "lstm-run (in the output folder)",
-                 "train_config": tcfg.to_json(),
-                 "best_val_rmse_N": summary["best_val_rmse_N"],
-                 "best_iteration": summary["best_iteration"]}
+    ests, runs = [], []
+    for k in range(cfg.lstm_seeds):
+        tcfg = training.TrainConfig(max_epochs=cfg.epochs, seed=cfg.seed + k)
+        log(f"training LSTM {k + 1} of {cfg.lstm_seeds} (seed {tcfg.seed}): {cfg.epochs} epochs")
+        run = os.path.join(out_dir, "lstm-run" if k == 0 else f"lstm-run-{k}")
+        summary = training.train(data, run, tcfg, resume=True, progress=progress)
+        ests.append(lstm.load(os.path.join(run, "best"))[0])
+        runs.append({"path": f"{os.path.basename(run)} (in the output folder)",
+                     "best_val_rmse_N": summary["best_val_rmse_N"],
+                     "best_iteration": summary["best_iteration"]})
+    return ests, {"source": "trained", "seeds": [cfg.seed + k for k in range(cfg.lstm_seeds)],
+                  "train_config": {**tcfg.to_json(), "seed": "seed + k"}, "runs": runs}
+
+
+def median_index(ms):
+    """Index of the run with the median paper-scene departure (a failed or non-finite
+    run counts as the worst; the lower middle of an even count)."""
+    key = [np.inf if m is None else m["max_departure_m"] + 1e3 * (m["left_road"] or m["collision"])
+           for m in ms]
+    return int(np.argsort(key, kind="stable")[(len(ms) - 1) // 2])
 
 
 def run(out_dir, cfg: ReproduceConfig = ReproduceConfig(), progress=True, log=print):
@@ -280,29 +296,35 @@ def _run(out_dir, cfg, progress, log, write):
     t_start = time.perf_counter()
     timings = {}
     n = int(round(cfg.seconds / CONTROL_DT))
-    lstm_est, lstm_info = (None, None)
+    lstm_ests, lstm_info = [None], None
     if "lstm" in cfg.estimators:
         t0 = time.perf_counter()
-        lstm_est, lstm_info = _lstm(cfg, out_dir, progress, log)
-        lstm_est = sharding.sync_from_first_process(lstm_est)
+        lstm_ests, lstm_info = _lstm(cfg, out_dir, progress, log)
+        lstm_ests = [sharding.sync_from_first_process(e) for e in lstm_ests]
         timings["lstm_s"] = time.perf_counter() - t0
     specs = sweep_specs(cfg.sweep, cfg.seed)
     paper = {}        # (controller, estimator) -> metrics
     traj = {}         # name -> Log of one run, for figures and re-derivation
     noise = {}        # estimator -> {case: metrics}
     sweep = {}        # estimator -> [metrics]
-    pairs = [(est, ctrl) for est in cfg.estimators for ctrl in cfg.controllers
+    seeds = []        # per LSTM: {"paper": metrics, "noise": {case: metrics}, "sweep": [...]}
+    # 4wisd-dyc first: the LSTM the other controllers get is the median one it found
+    pairs = [(est, ctrl) for est in cfg.estimators
+             for ctrl in sorted(cfg.controllers, key=lambda c: c != "4wisd-dyc")
              if cfg.all_pairs or ctrl == "4wisd-dyc" or est == "oracle"]
     stage, n_stages = 0, len(pairs)
     log(f"closed loop, {n_stages} stages (controller/estimator): "
-        + ", ".join(f"{c}/{e}" for e, c in pairs))
+        + ", ".join(f"{c}/{e}" for e, c in pairs)
+        + (f"; the LSTM stage once per network ({len(lstm_ests)})" if len(lstm_ests) > 1
+           else ""))
+    rep = 0           # which LSTM the figures and the main tables show
     for est, ctrl in pairs:
         t0 = time.perf_counter()
         if ctrl != "4wisd-dyc":
             scens = [paper_scene(cfg.seed, 0.0)]
             if est == "oracle":   # the controllers compared over the sweep
                 scens += [_scenario(sp) for sp in specs]
-            lg = run_batch(ctrl, est, scens, n, False, lstm_est, progress)
+            lg = run_batch(ctrl, est, scens, n, False, lstm_ests[rep], progress)
             g = _take(lg, 0)
             paper[ctrl, est] = _metrics(g, paper_scene(), cfg.seconds)
             traj[f"{ctrl}/{est}"] = g
@@ -314,30 +336,40 @@ def _run(out_dir, cfg, progress, log, write):
             gains = [0.0, 1.0, float(np.sqrt(2.0))] if noisy else [0.0]
             scens = [paper_scene(cfg.seed, gn) for gn in gains]
             scens += [_scenario(sp, 1.0 if noisy else 0.0) for sp in specs]
-            lg = run_batch(ctrl, est, scens, n, noisy, lstm_est, progress)
-            g = _take(lg, 0)
-            paper[ctrl, est] = _metrics(g, paper_scene(), cfg.seconds)
-            traj[f"{ctrl}/{est}"] = g
+            outs = []
+            for e in (lstm_ests if est == "lstm" else [None]):  # one compiled loop for all
+                lg = run_batch(ctrl, est, scens, n, noisy, e, progress)
+                outs.append((lg, {
+                    "paper": _metrics(_take(lg, 0), paper_scene(), cfg.seconds),
+                    "noise": {case: _metrics(_take(lg, case), paper_scene(), cfg.seconds)
+                              for case in ((1, 2) if noisy else ())},
+                    "sweep": [_metrics(_take(lg, len(gains) + i), scens[len(gains) + i],
+                                       cfg.seconds) for i in range(len(specs))]}))
+            if est == "lstm":
+                seeds = [o for _, o in outs]
+                rep = median_index([o["paper"] for o in seeds])
+            lg, o = outs[rep if est == "lstm" else 0]
+            paper[ctrl, est] = o["paper"]
+            traj[f"{ctrl}/{est}"] = _take(lg, 0)
             if noisy:
-                noise[est] = {}
+                noise[est] = o["noise"]
                 for case in (1, 2):
-                    gc = _take(lg, case)
-                    traj[f"{ctrl}/{est}/noise{case}"] = gc
-                    noise[est][case] = _metrics(gc, paper_scene(), cfg.seconds)
-            k0 = len(gains)
-            sweep[f"{ctrl}/{est}"] = [_metrics(_take(lg, k0 + i), scens[k0 + i],
-                                               cfg.seconds) for i in range(len(specs))]
+                    traj[f"{ctrl}/{est}/noise{case}"] = _take(lg, case)
+            sweep[f"{ctrl}/{est}"] = o["sweep"]
         dt_stage = timings[f"{ctrl}/{est}_s"] = time.perf_counter() - t0
         stage += 1
-        log(f"[{stage}/{n_stages}] {ctrl}/{est}: {len(scens)} run(s) x {cfg.seconds:g} s "
-            f"in {dt_stage:.1f} s ({len(scens) * cfg.seconds / dt_stage:.0f} "
+        runs = len(scens) * (len(lstm_ests) if est == "lstm" and ctrl == "4wisd-dyc" else 1)
+        log(f"[{stage}/{n_stages}] {ctrl}/{est}: {runs} run(s) x {cfg.seconds:g} s "
+            f"in {dt_stage:.1f} s ({runs * cfg.seconds / dt_stage:.0f} "
             "scenario-s/s, compiling included)")
         # each stage's program runs once: free it (and its machine code; fifteen kept
         # compiled closed loops outgrew the kernel's 65530 memory maps per process,
         # and LLVM failed with "Cannot allocate memory")
         _RUNNERS.clear()
         jax.clear_caches()
-    results = _results(cfg, paper, noise, sweep, specs, lstm_info)
+    if lstm_info is not None and len(seeds) > 1:
+        lstm_info = {**lstm_info, "representative": rep}
+    results = _results(cfg, paper, noise, sweep, specs, lstm_info, seeds)
     if not write:
         return results
     # files: results.json (deterministic), timings.json, trajectories.npz, figures, report.md
@@ -393,7 +425,7 @@ def _summary(ms, specs, labels):
             if labels else None, "by_mu_low": by_mu}
 
 
-def _results(cfg, paper, noise, sweep, specs, lstm_info):
+def _results(cfg, paper, noise, sweep, specs, lstm_info, seeds=()):
     loop = json.loads(json.dumps(dataclasses.asdict(loop_config("4wisd-dyc", "oracle", False)),
                                  default=str))
     labels = sweep_labels(specs)
@@ -411,17 +443,68 @@ def _results(cfg, paper, noise, sweep, specs, lstm_info):
            "paper_scene": {f"{c}/{e}": m for (c, e), m in paper.items()},
            "noise_cases": {}, "sweep": {}, "paper": PAPER}
     for est, cases in noise.items():
-        base = paper["4wisd-dyc", est]
-        entry = {}
-        for case, m in cases.items():
-            e = {"metrics": m}
-            if m is not None and base is not None:
-                e["relative_error_fx"] = relative_error(m["rmse_fx_N"], base["rmse_fx_N"])
-                e["relative_error_fy"] = relative_error(m["rmse_fy_N"], base["rmse_fy_N"])
-            entry[f"case{case}"] = e
-        res["noise_cases"][est] = entry
+        res["noise_cases"][est] = _noise_entry(cases, paper["4wisd-dyc", est])
     for key, ms in sweep.items():
         res["sweep"][key] = {"summary": _summary(ms, specs, labels),
                              "runs": [{"scenario": sp, "feasibility": lb, "metrics": m}
                                       for sp, lb, m in zip(specs, labels, ms)]}
+    if len(seeds) > 1:
+        res["lstm_seeds"] = over_seeds(seeds, specs, labels)
     return res
+
+
+def _noise_entry(cases, base):
+    """{"case1": {metrics, eq. 58 relative errors to ``base``}, ...}."""
+    entry = {}
+    for case, m in cases.items():
+        e = {"metrics": m}
+        if m is not None and base is not None:
+            e["relative_error_fx"] = relative_error(m["rmse_fx_N"], base["rmse_fx_N"])
+            e["relative_error_fy"] = relative_error(m["rmse_fy_N"], base["rmse_fy_N"])
+        entry[f"case{case}"] = e
+    return entry
+
+
+def spread(values):
+    """{median, min, max, n} of the finite values (None: none)."""
+    v = [float(x) for x in values if x is not None]
+    return ({"median": float(np.median(v)), "min": min(v), "max": max(v), "n": len(v)}
+            if v else None)
+
+
+def _failed(m):
+    return m is None or bool(m["collision"] or m["left_road"])
+
+
+def over_seeds(seeds, specs, labels):
+    """Each trained LSTM's numbers (``per_seed``) and their ``spread`` (``over_seeds``):
+    the paper scene, the noise cases and the sweep's feasible scenes."""
+    per = []
+    for o in seeds:
+        summ = _summary(o["sweep"], specs, labels)
+        per.append({"paper_scene": o["paper"], "noise_cases": _noise_entry(o["noise"], o["paper"]),
+                    "sweep_feasible": summ["feasible"], "sweep_all": _rates(o["sweep"])})
+    ps = [p["paper_scene"] for p in per]
+    get = lambda ms, k: [None if m is None else m[k] for m in ms]  # noqa: E731
+    out = {"paper_scene": {
+        "max_departure_m": spread(get(ps, "max_departure_m")),
+        "max_beta_error_deg": spread(get(ps, "max_beta_error_deg")),
+        **{f: {w: spread([None if m is None else m[f][w] for m in ps]) for w in WHEELS}
+           for f in ("rmse_fx_N", "rmse_fy_N")},
+        "failed_runs": sum(map(_failed, ps))}, "noise_cases": {}, "sweep_feasible": {
+        k: spread([p["sweep_feasible"][k] for p in per])
+        for k in ("on_road_no_collision_rate", "collision_rate", "left_road_rate",
+                  "median_max_departure_m")}}
+    for case in ("case1", "case2"):
+        es = [p["noise_cases"].get(case) for p in per]
+        if not any(es):
+            continue
+        ms = [e and e["metrics"] for e in es]
+        rel = {f: spread([np.mean(list(e[f"relative_error_{f}"].values()))
+                          if e and f"relative_error_{f}" in e else None for e in es])
+               for f in ("fx", "fy")}
+        out["noise_cases"][case] = {"max_departure_m": spread(get(ms, "max_departure_m")),
+                                    "mean_relative_error_fx": rel["fx"],
+                                    "mean_relative_error_fy": rel["fy"],
+                                    "failed_runs": sum(map(_failed, ms))}
+    return {"per_seed": per, "over_seeds": out}

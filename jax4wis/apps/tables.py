@@ -129,8 +129,123 @@ def sweep_sentence(res) -> str:
     return textwrap.fill(text, width=90, break_on_hyphens=False) + "\n"
 
 
+def _fill(text):
+    return textwrap.fill(text, width=90, break_on_hyphens=False) + "\n"
+
+
+def _dep(ps, key):
+    m = ps.get(key)
+    return "n/a" if m is None else f"{m['max_departure_m']:.2f} m"
+
+
+def paper_scene_sentence(res) -> str:
+    """README: oracle forces on the paper scene per controller, against the 0.2 m target."""
+    ps = res["paper_scene"]
+    d = ps["4wisd-dyc/oracle"]["max_departure_m"]
+    return _fill(f"On the paper scene oracle forces depart {d:.2f} m with 4wisd-dyc (target "
+                 f"at most 0.2 m: {'met' if d <= 0.2 else 'not met'}; 4wis "
+                 f"{_dep(ps, '4wis/oracle')}, fws {_dep(ps, 'fws/oracle')}).")
+
+
+def peer_bullet(res) -> str:
+    """README: the EKF's Magic-Formula peer on the paper scene."""
+    m = res["paper_scene"].get("4wisd-dyc/ekf-mf")
+    if m is None:
+        return "- (the EKF's Magic-Formula peer was not run)\n"
+    fy = [m["rmse_fy_N"][w] for w in WHEELS]
+    return ("- " + _fill(
+        f"The EKF with the plant's Magic Formula tire (`--estimator ekf-mf`), given the true "
+        f"road friction as reproduce gives every DYC, drives the paper scene at "
+        f"{m['max_departure_m']:.2f} m with Fy RMSE {min(fy):.0f}-{max(fy):.0f} N; with the "
+        f"friction it estimates itself it does worse ([docs/estimators.md]"
+        f"(docs/estimators.md)).").rstrip("\n").replace("\n", "\n  ") + "\n")
+
+
+def paper_scene_notes(res) -> str:
+    """docs/reproduce.md: other controllers, toe, and the noise cases in one paragraph."""
+    ps, nc = res["paper_scene"], res["noise_cases"]
+    toe = max(m["final_toe_deg"] for m in ps.values() if m is not None)
+    parts = []
+    for est, name in (("ekf", "the EKF"), ("ekf-mf", "its Magic-Formula peer"),
+                      ("lstm", "the LSTM")):
+        if est in nc:
+            ms = [nc[est][c]["metrics"] for c in ("case1", "case2")]
+            out = ("" if all(m and not (m["collision"] or m["left_road"]) for m in ms)
+                   else " (a run left the road or hit the obstacle: see the report)")
+            parts.append(f"{name} {' / '.join(_fmt_dep(m) for m in ms)} m{out}")
+    rel = {e: sum(nc[e]["case2"]["relative_error_fy"].values()) / 4 for e in nc
+           if "relative_error_fy" in nc[e]["case2"]}
+    text = (f"Oracle forces with the other controllers: 4wis {_dep(ps, '4wis/oracle')}, fws "
+            f"{_dep(ps, 'fws/oracle')}. At the end of every paper-scene run the toe (left "
+            f"minus right steer, each axle) is at most {toe:.1g} deg. Noise (4wisd-dyc, cases "
+            f"1 / 2): " + ", ".join(parts) + ". Case-2 mean Fy relative error (eq. 58): "
+            + ", ".join(f"{v:.2f} ({k})" for k, v in rel.items()) + ".")
+    return _fill(text)
+
+
+def _fmt_dep(m):
+    return "n/a" if m is None else f"{m['max_departure_m']:.2f}"
+
+
+def targets(res) -> str:
+    """docs/reproduce.md: the closed-loop targets (oracle forces, 4wisd-dyc), met or not."""
+    m = res["paper_scene"]["4wisd-dyc/oracle"]
+    f = res["sweep"]["4wisd-dyc/oracle"]["summary"]["feasible"]
+    n = f["runs"]
+    toe = max(mm["final_toe_deg"] for mm in res["paper_scene"].values() if mm is not None)
+    hits = round(f["collision_rate"] * n)
+    rows = [("paper scene: max departure", "at most 0.2 m", f"{m['max_departure_m']:.2f} m",
+             m["max_departure_m"] <= 0.2),
+            ("paper scene: collision", "none", _yes(m["collision"]), not m["collision"]),
+            ("paper scene: toe at the end, every run", "under 0.5 deg", f"{toe:.1g} deg",
+             toe < 0.5),
+            ("sweep, feasible: on the road", "at least 95 %",
+             f"{100 * (1 - f['left_road_rate']):.1f} %", 1 - f["left_road_rate"] >= 0.95),
+            ("sweep, feasible: collisions", "none", f"{hits} of {n}", hits == 0),
+            ("sweep, feasible: median max departure", "at most 0.3 m",
+             f"{f['median_max_departure_m']:.2f} m", f["median_max_departure_m"] <= 0.3)]
+    lines = ["| target (4wisd-dyc, oracle forces) | wanted | measured | |",
+             "| --- | --- | ---: | --- |"]
+    lines += [f"| {a} | {b} | {c} | {'met' if ok else 'not met'} |" for a, b, c, ok in rows]
+    return "\n".join(lines) + "\n"
+
+
+def sweep_failures(res) -> str:
+    """docs/reproduce.md: every feasible sweep scene 4wisd-dyc with oracle forces failed."""
+    lines = []
+    for r in res["sweep"]["4wisd-dyc/oracle"]["runs"]:
+        m, sp, lb = r["metrics"], r["scenario"], r["feasibility"]
+        if not lb["feasible"] or (m and not (m["collision"] or m["left_road"])):
+            continue
+        what = "non-finite" if m is None else " and ".join(
+            w for w, k in (("hit the obstacle", "collision"), ("left the road", "left_road"))
+            if m[k])
+        side = ("" if sp.get("patch_y1_m", 1e6) > 1e5 and sp.get("patch_y0_m", -1e6) < -1e5
+                else ", split-mu")
+        lines.append(f"- {what}: {sp['speed_kmh']:.0f} km/h, obstacle at "
+                     f"{sp['obstacle_x_m']:.0f} m ({lb['time_s']:.1f} s ahead), patch mu "
+                     f"{sp['mu_low']:.2f} from {sp['patch_x0_m']:.0f} to {sp['patch_x1_m']:.0f} "
+                     f"m{side}; the point mass needs {lb['a_required_mps2']:.1f} of "
+                     f"{lb['a_max_mps2']:.1f} m/s^2")
+    return "\n".join(lines or ["- none"]) + "\n"
+
+
 BLOCKS = {"paper-scene-short": paper_scene_short, "paper-scene-long": paper_scene_long,
-          "sweep-table": sweep_table, "sweep-sentence": sweep_sentence}
+          "sweep-table": sweep_table, "sweep-sentence": sweep_sentence,
+          "paper-scene-sentence": paper_scene_sentence, "peer-bullet": peer_bullet,
+          "paper-scene-notes": paper_scene_notes, "targets": targets,
+          "sweep-failures": sweep_failures}
+#: the blocks each page must carry (a page that lost one fails the staleness test)
+PAGE_BLOCKS = {"README.md": {"paper-scene-short", "sweep-sentence", "paper-scene-sentence",
+                             "peer-bullet"},
+               os.path.join("docs", "reproduce.md"): {"paper-scene-long", "sweep-table",
+                                                      "paper-scene-notes", "targets",
+                                                      "sweep-failures"}}
+
+
+def blocks_in(text) -> set:
+    """The names of the generated blocks in a page."""
+    return {m.group(2) for m in _BLOCK.finditer(text)}
 
 
 def render(text: str, res) -> str:

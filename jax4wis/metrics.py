@@ -7,6 +7,10 @@ ignores the car's yaw (below 10 deg in these runs, so the box corners move < 0.4
 
 from __future__ import annotations
 
+import functools
+
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jax4wis import apf
@@ -50,8 +54,16 @@ def box_clearance(x, y, ox, oy, o_len, o_wid):
 
 def reference_path(scene: apf.Scene, speed, seconds, dt=0.01):
     """(x_ref, y_ref) of the APF path from the start, long enough for the run."""
-    _, y, x = apf.global_path(scene, 0.0, 0.0, speed, seconds * 1.2, dt)
+    n = int(round(seconds * 1.2 / dt))
+    _, y, x = _path(scene, jnp.asarray(speed, jnp.result_type(float)), n, dt)
     return np.asarray(x, np.float64), np.asarray(y, np.float64)
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _path(scene, speed, n, dt):
+    # compiled once per scene structure and length: a bare lax.scan traces and compiles
+    # its body on every call (half a second each, for every run of a sweep)
+    return apf.local_path(scene, 0.0, 0.0, speed, n, dt)
 
 
 def compute(log, scene: apf.Scene, speed, params, dt, seconds):

@@ -39,10 +39,21 @@ def _pct(x):
 
 
 #: (label, results key) of the paper-scene rows
-PAPER_ROWS = (("oracle forces", "4wisd-dyc/oracle"), ("LSTM (shipped)", "4wisd-dyc/lstm"),
+PAPER_ROWS = (("oracle forces", "4wisd-dyc/oracle"), ("LSTM", "4wisd-dyc/lstm"),
               ("EKF (ours)", "4wisd-dyc/ekf"), ("EKF, Magic Formula tire", "4wisd-dyc/ekf-mf"))
 PAPER_NUMBERS = (("LSTM (paper)", "0.32", "295 / 288 / 251 / 138"),
                  ("EKF (paper)", "1.28", "998 / 718 / 729 / 519"))
+
+
+def lstm_label(res) -> str:
+    """'LSTM (shipped)', or 'LSTM (median of 3 trained)' and the like."""
+    info = res.get("lstm") or {}
+    n = len(info.get("seeds") or [None])
+    return f"LSTM ({info.get('source', '?')})" if n == 1 else f"LSTM (median of {n} {info['source']})"
+
+
+def _rows(res, rows=PAPER_ROWS):
+    return [(lstm_label(res) if label == "LSTM" else label, key) for label, key in rows]
 
 
 def paper_scene_short(res) -> str:
@@ -50,7 +61,7 @@ def paper_scene_short(res) -> str:
     ps = res["paper_scene"]
     lines = ["| estimator | max departure [m] | left road | Fy RMSE FL/FR/RL/RR [N] |",
              "| --- | ---: | --- | --- |"]
-    for label, key in PAPER_ROWS:
+    for label, key in _rows(res):
         if key in ps and ps[key] is not None:
             m = ps[key]
             lines.append(f"| {label} | {m['max_departure_m']:.2f} | {_yes(m['left_road'])} | "
@@ -65,7 +76,7 @@ def paper_scene_long(res) -> str:
     lines = ["| 4wisd-dyc, paper scene | max departure [m] | left road | collision | "
              "max side-slip error [deg] | Fy RMSE FL/FR/RL/RR [N] |",
              "| --- | ---: | --- | --- | ---: | --- |"]
-    for label, key in PAPER_ROWS + (("none (linear-tire guess)", "4wisd-dyc/none"),):
+    for label, key in _rows(res, PAPER_ROWS + (("none (linear-tire guess)", "4wisd-dyc/none"),)):
         m = ps.get(key)
         if m is None:
             continue
@@ -112,7 +123,13 @@ def sweep_sentence(res) -> str:
     n = f["4wisd-dyc/oracle"]["runs"]
     ok = {k: v["on_road_no_collision_rate"] for k, v in f.items()}
     hits = round(f["4wisd-dyc/oracle"]["collision_rate"] * n)
-    ests = f"{_pct(ok['4wisd-dyc/lstm'])} with the shipped LSTM, "
+    sd = res.get("lstm_seeds")
+    if sd:
+        r = sd["over_seeds"]["sweep_feasible"]["on_road_no_collision_rate"]
+        ests = (f"{_pct(r['median'])} with the LSTM (median of {r['n']} trained, "
+                f"{_pct(r['min'])}-{_pct(r['max'])}), ")
+    else:
+        ests = f"{_pct(ok['4wisd-dyc/lstm'])} with the {lstm_label(res)[6:-1]} LSTM, "
     if "4wisd-dyc/ekf-mf" in ok:
         ests += (f"{_pct(ok['4wisd-dyc/ekf'])} with the EKF and "
                  f"{_pct(ok['4wisd-dyc/ekf-mf'])} with its Magic-Formula peer")
@@ -230,17 +247,27 @@ def sweep_failures(res) -> str:
     return "\n".join(lines or ["- none"]) + "\n"
 
 
+def lstm_seeds(res) -> str:
+    """docs/reproduce.md: the LSTM's numbers over its training seeds (report.md's table)."""
+    from jax4wis.apps.report import seeds_table
+
+    lines = seeds_table(res)
+    if not lines:
+        return "One LSTM (the shipped one): no spread over training seeds.\n"
+    return "\n".join(lines[2:]).strip() + "\n"
+
+
 BLOCKS = {"paper-scene-short": paper_scene_short, "paper-scene-long": paper_scene_long,
           "sweep-table": sweep_table, "sweep-sentence": sweep_sentence,
           "paper-scene-sentence": paper_scene_sentence, "peer-bullet": peer_bullet,
           "paper-scene-notes": paper_scene_notes, "targets": targets,
-          "sweep-failures": sweep_failures}
+          "sweep-failures": sweep_failures, "lstm-seeds": lstm_seeds}
 #: the blocks each page must carry (a page that lost one fails the staleness test)
 PAGE_BLOCKS = {"README.md": {"paper-scene-short", "sweep-sentence", "paper-scene-sentence",
                              "peer-bullet"},
                os.path.join("docs", "reproduce.md"): {"paper-scene-long", "sweep-table",
                                                       "paper-scene-notes", "targets",
-                                                      "sweep-failures"}}
+                                                      "sweep-failures", "lstm-seeds"}}
 
 
 def blocks_in(text) -> set:

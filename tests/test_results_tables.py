@@ -12,8 +12,11 @@ import pytest
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RES = json.loads((ROOT / "docs" / "reproduce-results.json").read_text())
 WHEELS = ("FL", "FR", "RL", "RR")
-ROWS = {"oracle forces": "4wisd-dyc/oracle", "LSTM (shipped)": "4wisd-dyc/lstm",
-        "EKF (ours)": "4wisd-dyc/ekf"}
+_INFO = RES.get("lstm") or {}
+_N = len(_INFO.get("seeds") or [None])
+ROWS = {"oracle forces": "4wisd-dyc/oracle",
+        (f"LSTM ({_INFO['source']})" if _N == 1 else f"LSTM (median of {_N} {_INFO['source']})"):
+        "4wisd-dyc/lstm", "EKF (ours)": "4wisd-dyc/ekf"}
 
 
 def _table_rows(text):
@@ -54,7 +57,13 @@ def test_readme_sweep_sentence_is_the_results_file():
     assert f"4wis {_pct(ok['4wis/oracle'])}, fws {_pct(ok['fws/oracle'])}" in text
     hits = round(f["4wisd-dyc/oracle"]["collision_rate"] * n)
     assert f"{hits} of {n} hit the obstacle" in text
-    assert f"{_pct(ok['4wisd-dyc/lstm'])} with the shipped LSTM" in text
+    sd = RES.get("lstm_seeds")
+    r = sd["over_seeds"]["sweep_feasible"]["on_road_no_collision_rate"] if sd else None
+    if sd:
+        rng = {_pct(r["min"]), _pct(r["max"])}
+        rng = rng.pop() if len(rng) == 1 else f"{_pct(r['min'])}-{_pct(r['max'])}"
+    assert (f"{_pct(r['median'])} with the LSTM (median of {r['n']} trained, {rng})" if sd
+            else f"{_pct(ok['4wisd-dyc/lstm'])} with the shipped LSTM") in text
     assert f"{_pct(ok['4wisd-dyc/ekf'])} with the EKF" in text
     med = f["4wisd-dyc/oracle"]["median_max_departure_m"]
     assert f"median maximum departure {med:.2f} m (oracle)" in text
@@ -86,3 +95,23 @@ def test_generated_blocks_are_up_to_date():
         assert tables.render(text, RES) == text, f"{page} is stale: python -m jax4wis.apps.tables"
     with pytest.raises(ValueError, match="unknown generated block"):
         tables.render("<!-- generated: nope -->\n<!-- /generated -->", RES)
+
+
+def test_from_run_copies_results_report_and_figures(tmp_path):
+    from jax4wis.apps import tables
+
+    run, root = tmp_path / "run", tmp_path / "root"
+    (root / "docs" / "figures" / "reproduce").mkdir(parents=True)
+    (root / "docs" / "figures" / "reproduce" / "old.png").write_bytes(b"old")
+    run.mkdir()
+    (run / "results.json").write_text('{"a": 1}')
+    (run / "report.md").write_text("x ![paths](fig12_paths.png) y [not](a.md)\n")
+    (run / "fig12_paths.png").write_bytes(b"png")
+    tables.take_run(str(run), str(root))
+    assert (root / "docs" / "reproduce-results.json").read_text() == '{"a": 1}'
+    assert (root / "docs" / "reproduce-report.md").read_text() == \
+        "x ![paths](figures/reproduce/fig12_paths.png) y [not](a.md)\n"
+    assert sorted(p.name for p in (root / "docs" / "figures" / "reproduce").iterdir()) == \
+        ["fig12_paths.png"]
+    with pytest.raises(SystemExit, match="no results.json"):
+        tables.take_run(str(tmp_path), str(root))

@@ -336,7 +336,9 @@ def report(res, figures=()) -> str:
     lines += ["## The paper's claims", ""]
     claims = (table_iii_claim(ps, P, seconds) + tracking_claim(ps, seconds)
               + noise_claims(ps, nc, seconds))
-    claims += seed_claims(res)
+    if res.get("lstm_seeds"):   # the claims above are the median network's; then over all
+        claims = [f"Median network: {c[0].lower()}{c[1:]}" if "LSTM" in c else c
+                  for c in claims] + seed_claims(res)
     lines += [f"- {c}" for c in claims or ["(the EKF and LSTM runs were not made)"]]
     if res.get("lstm_seeds"):
         lines += ["", *seeds_table(res)]

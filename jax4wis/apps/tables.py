@@ -6,6 +6,11 @@ results, so the pages never drift from the committed results file:
 
     python -m jax4wis.apps.tables                      # rewrite README.md, docs/reproduce.md
     python -m jax4wis.apps.tables --check              # exit 1 if a page is stale
+    python -m jax4wis.apps.tables --from-run runs/reproduce   # take a run's results first
+
+``--from-run DIR`` copies a reproduce run's results.json to docs/reproduce-results.json,
+its figures to docs/figures/reproduce/ and its report.md (figure links rewritten) to
+docs/reproduce-report.md, then rewrites the blocks.
 """
 
 from __future__ import annotations
@@ -126,8 +131,9 @@ def sweep_sentence(res) -> str:
     sd = res.get("lstm_seeds")
     if sd:
         r = sd["over_seeds"]["sweep_feasible"]["on_road_no_collision_rate"]
-        ests = (f"{_pct(r['median'])} with the LSTM (median of {r['n']} trained, "
-                f"{_pct(r['min'])}-{_pct(r['max'])}), ")
+        rng = (_pct(r["min"]) if _pct(r["min"]) == _pct(r["max"])
+               else f"{_pct(r['min'])}-{_pct(r['max'])}")
+        ests = f"{_pct(r['median'])} with the LSTM (median of {r['n']} trained, {rng}), "
     else:
         ests = f"{_pct(ok['4wisd-dyc/lstm'])} with the {lstm_label(res)[6:-1]} LSTM, "
     if "4wisd-dyc/ekf-mf" in ok:
@@ -227,6 +233,52 @@ def targets(res) -> str:
     return "\n".join(lines) + "\n"
 
 
+def estimator_targets(res) -> str:
+    """docs/reproduce.md: the estimator targets (the LSTM's medians over its seeds)."""
+    ps, nc = res["paper_scene"], res["noise_cases"]
+    sd = (res.get("lstm_seeds") or {}).get("over_seeds")
+    ml = ps["4wisd-dyc/lstm"]
+    med = (lambda f, w: sd["paper_scene"][f][w]["median"]) if sd else (
+        lambda f, w: ml[f][w])
+    fy = max(med("rmse_fy_N", w) for w in WHEELS)
+    fx = max(med("rmse_fx_N", w) for w in WHEELS)
+    dep = sd["paper_scene"]["max_departure_m"]["median"] if sd else ml["max_departure_m"]
+    fail = sd["paper_scene"]["failed_runs"] if sd else int(ml["collision"] or ml["left_road"])
+    n = len(res["lstm_seeds"]["per_seed"]) if sd else 1
+    bad_noise = {e: sum(bool(nc[e][c]["metrics"] is None or nc[e][c]["metrics"]["collision"]
+                             or nc[e][c]["metrics"]["left_road"]) for c in ("case1", "case2"))
+                 for e in ("lstm", "ekf") if e in nc}
+    c1 = (sd["noise_cases"]["case1"]["max_departure_m"]["median"] if sd
+          else nc["lstm"]["case1"]["metrics"]["max_departure_m"])
+    lr_l = (sd["sweep_feasible"]["left_road_rate"]["median"] if sd else
+            res["sweep"]["4wisd-dyc/lstm"]["summary"]["feasible"]["left_road_rate"])
+    lr_o = res["sweep"]["4wisd-dyc/oracle"]["summary"]["feasible"]["left_road_rate"]
+    beta = (sd["paper_scene"]["max_beta_error_deg"]["median"] if sd
+            else ml["max_beta_error_deg"])
+    who = f"median of {n}" if sd else "one network"
+    rows = [(f"paper scene: Fy RMSE, worst wheel ({who})", "at most 300 N", f"{fy:.0f} N",
+             fy <= 300),
+            (f"paper scene: Fx RMSE, worst wheel ({who})", "at most 250 N", f"{fx:.0f} N",
+             fx <= 250),
+            (f"paper scene: max departure ({who})", "at most 0.35 m", f"{dep:.2f} m",
+             dep <= 0.35),
+            ("paper scene: LSTM runs that left the road or hit the obstacle", "none",
+             f"{fail} of {n}", fail == 0),
+            ("noise cases 1, 2: runs that failed (median LSTM network; EKF)", "none",
+             ", ".join(f"{k}: {v} of 2" for k, v in bad_noise.items()),
+             not any(bad_noise.values())),
+            (f"noise case 1: LSTM max departure ({who})", "at most 0.6 m", f"{c1:.2f} m",
+             c1 <= 0.6),
+            ("sweep, feasible, case 1: left road, LSTM against oracle", "within 5 points",
+             f"{100 * lr_l:.1f} % against {100 * lr_o:.1f} %", lr_l - lr_o <= 0.05),
+            (f"paper scene: LSTM max side-slip error ({who})", "under 1 deg",
+             f"{beta:.2f} deg", beta < 1.0)]
+    lines = ["| target (4wisd-dyc, estimated forces) | wanted | measured | |",
+             "| --- | --- | ---: | --- |"]
+    lines += [f"| {a} | {b} | {c} | {'met' if ok else 'not met'} |" for a, b, c, ok in rows]
+    return "\n".join(lines) + "\n"
+
+
 def sweep_failures(res) -> str:
     """docs/reproduce.md: every feasible sweep scene 4wisd-dyc with oracle forces failed."""
     lines = []
@@ -247,6 +299,29 @@ def sweep_failures(res) -> str:
     return "\n".join(lines or ["- none"]) + "\n"
 
 
+def claims_sentence(res) -> str:
+    """README: the paper's three claims, judged on each trained LSTM (``report``)."""
+    from jax4wis.apps import report as rp
+
+    sd, me = res.get("lstm_seeds"), res["paper_scene"].get("4wisd-dyc/ekf")
+    if me is None or "4wisd-dyc/lstm" not in res["paper_scene"]:
+        return "(the EKF and LSTM runs were not made)\n"
+    per = ([(p["paper_scene"], p["noise_cases"]) for p in sd["per_seed"]] if sd else
+           [(res["paper_scene"]["4wisd-dyc/lstm"], res["noise_cases"].get("lstm", {}))])
+    ne = res["noise_cases"].get("ekf", {}).get("case2", {}).get("relative_error_fy")
+    t3 = sum(m is not None and rp._wins(m, me) >= 5 for m, _ in per)
+    tr = sum(rp.tracking_verdict(m, me) == "holds" for m, _ in per)
+    nz = sum(bool(ne) and "relative_error_fy" in nc.get("case2", {})
+             and rp._mean(nc["case2"]["relative_error_fy"]) > rp._mean(ne) for _, nc in per)
+    n = len(per)
+    v = lambda k: "holds" if 2 * k > n else "does not hold"  # noqa: E731
+    return _fill(f"The paper's claims, judged on each of {n} LSTM{'s' if n > 1 else ''} "
+                 f"([report](docs/reproduce-report.md)): the loop tracks better with the LSTM than with the EKF: "
+                 f"{v(tr)} ({tr} of {n}); the LSTM's force RMSE is below the EKF's in most "
+                 f"channels (Table III): {v(t3)} ({t3} of {n}); the LSTM is the more "
+                 f"noise-sensitive (Fig. 16): {v(nz)} ({nz} of {n}).")
+
+
 def lstm_seeds(res) -> str:
     """docs/reproduce.md: the LSTM's numbers over its training seeds (report.md's table)."""
     from jax4wis.apps.report import seeds_table
@@ -261,13 +336,15 @@ BLOCKS = {"paper-scene-short": paper_scene_short, "paper-scene-long": paper_scen
           "sweep-table": sweep_table, "sweep-sentence": sweep_sentence,
           "paper-scene-sentence": paper_scene_sentence, "peer-bullet": peer_bullet,
           "paper-scene-notes": paper_scene_notes, "targets": targets,
-          "sweep-failures": sweep_failures, "lstm-seeds": lstm_seeds}
+          "sweep-failures": sweep_failures, "lstm-seeds": lstm_seeds,
+          "claims-sentence": claims_sentence, "estimator-targets": estimator_targets}
 #: the blocks each page must carry (a page that lost one fails the staleness test)
 PAGE_BLOCKS = {"README.md": {"paper-scene-short", "sweep-sentence", "paper-scene-sentence",
-                             "peer-bullet"},
+                             "peer-bullet", "claims-sentence"},
                os.path.join("docs", "reproduce.md"): {"paper-scene-long", "sweep-table",
                                                       "paper-scene-notes", "targets",
-                                                      "sweep-failures", "lstm-seeds"}}
+                                                      "sweep-failures", "lstm-seeds",
+                                                      "estimator-targets"}}
 
 
 def blocks_in(text) -> set:
@@ -285,12 +362,40 @@ def render(text: str, res) -> str:
     return _BLOCK.sub(sub, text)
 
 
+FIGURES = os.path.join("docs", "figures", "reproduce")
+
+
+def take_run(run_dir, root="."):
+    """A reproduce run's results.json, report.md and figures into docs (module docstring)."""
+    import glob
+    import shutil
+
+    for name in ("results.json", "report.md"):
+        if not os.path.isfile(os.path.join(run_dir, name)):
+            raise SystemExit(f"{run_dir}: no {name}; is it a reproduce output folder?")
+    shutil.copyfile(os.path.join(run_dir, "results.json"), os.path.join(root, RESULTS))
+    figs = os.path.join(root, FIGURES)
+    shutil.rmtree(figs, ignore_errors=True)
+    os.makedirs(figs)
+    for png in sorted(glob.glob(os.path.join(run_dir, "*.png"))):
+        shutil.copyfile(png, os.path.join(figs, os.path.basename(png)))
+    with open(os.path.join(run_dir, "report.md")) as f:
+        text = re.sub(r"\]\(([\w.-]+\.png)\)", r"](figures/reproduce/\1)", f.read())
+    with open(os.path.join(root, "docs", "reproduce-report.md"), "w") as f:
+        f.write(text)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--results", default=RESULTS, help=f"results file (default {RESULTS})")
     ap.add_argument("--root", default=".", help="project root holding the pages")
     ap.add_argument("--check", action="store_true", help="only check; exit 1 if stale")
+    ap.add_argument("--from-run", metavar="DIR", default=None,
+                    help="a reproduce output folder: its results, report and figures go to "
+                    "docs first")
     a = ap.parse_args(argv)
+    if a.from_run:
+        take_run(a.from_run, a.root)
     with open(os.path.join(a.root, a.results)) as f:
         res = json.load(f)
     stale = []

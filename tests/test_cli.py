@@ -227,3 +227,19 @@ def test_simulate_defaults_are_reproduces():
     weights, cfg = cli.simulate_config(a)
     assert weights == mpc.TUNED and cfg.dyc.mu_mode == "nominal"
     assert cfg.mpc.dt_pred == cfg.mpc.dt and not cfg.stop_off_road
+
+
+def test_reproduce_compile_cache_setting(tmp_path, monkeypatch):
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        cli._compile_cache(str(tmp_path))
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path)
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "env"))
+        cli._compile_cache(None)
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "env")
+        cli._compile_cache("none")   # off
+        assert jax.config.jax_compilation_cache_dir is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

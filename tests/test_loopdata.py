@@ -35,10 +35,11 @@ def test_closed_loop_data_rows_are_the_loops_readings_and_commands(tmp_path):
     np.testing.assert_allclose(sens[1, :, ch.index("vx")], np.asarray(log.vx), rtol=1e-6)
     # float32 rounding of the batched run against the single one grows over the steps
     # (the batch takes the compacting QP path, the single run qp.solve: up to 4e-7 rad
-    # apart, 7e-5 relative); a misaligned row is ~1e-3 rad off
+    # apart, 7e-5 relative; torques 1.3e-4 relative); a row misaligned by one step is
+    # ~1e-3 rad off, its torque a median 1.4 % (up to 34 %)
     np.testing.assert_allclose(inputs[1, :, :4], np.asarray(log.steer_cmd), rtol=1e-4,
                                atol=1e-6)
-    np.testing.assert_allclose(inputs[1, :, 4:], np.asarray(log.torque_cmd), rtol=1e-5,
+    np.testing.assert_allclose(inputs[1, :, 4:], np.asarray(log.torque_cmd), rtol=5e-4,
                                atol=1e-3)
     # the format the LSTM's training reads
     loader = datagen.WindowLoader(out, window=25, batch_size=2)

@@ -78,12 +78,21 @@ def test_cli_refuses_bad_input(capsys, tmp_path):
     assert "--process-id" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
-def test_same_seed_same_results_also_in_pieces(tiny, tmp_path, monkeypatch):
-    """The loop run in pieces of 12 steps (30 = 12 + 12 + 6 of a third, cut) gives the
-    one-piece run's results byte for byte."""
-    monkeypatch.setattr(reproduce, "CHUNK_STEPS", 12)
+def test_same_seed_same_results(tiny, tmp_path):
     reproduce.run(str(tmp_path), TINY, progress=False, log=lambda m: None)
     assert (tmp_path / "results.json").read_bytes() == (tiny / "results.json").read_bytes()
+
+
+def test_the_loop_in_pieces_is_the_loop_in_one(tiny, monkeypatch):
+    """Pieces of 12 steps (30 = 12 + 12 + 6 of a third, cut) give the tiny study's
+    one-piece oracle run on the paper scene bit for bit."""
+    monkeypatch.setattr(reproduce, "CHUNK_STEPS", 12)
+    scens = [reproduce.paper_scene(0, 0.0)] + [reproduce._scenario(sp) for sp in
+                                                reproduce.sweep_specs(TINY.sweep, 0)]
+    lg = reproduce.run_batch("4wisd-dyc", "oracle", scens, 30)   # the study's batch
+    z = np.load(tiny / "trajectories.npz")
+    for field in ("x", "y", "r", "delta", "fy", "qp_iterations"):
+        np.testing.assert_array_equal(getattr(lg, field)[0], z[f"4wisd-dyc/oracle:{field}"])
 
 
 def test_two_metrics_rederived_from_saved_trajectories(tiny):

@@ -34,7 +34,7 @@ def test_mpc_weights_refuses_bad_input(tmp_path, args):
 
 
 def test_estimator_options_writes_table_and_json(tmp_path):
-    names = ["lstm/integrate", "oracle/mu-estimated"]
+    names = ["oracle/mu-estimated"]   # one compiled loop (each setting is one)
     _load("estimator_options").main(["--out", str(tmp_path), "--seconds", "0.3", "--scenes",
                                      "2", "--settings", *names])
     d = json.loads((tmp_path / "estimator-options.json").read_text())

@@ -293,6 +293,10 @@ def _build_parser():
     r.add_argument("--seed", type=_seed, default=0, help="root seed (default 0)")
     _output_args(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.add_argument("--compile-cache", metavar="DIR", default=None,
+                   help="JAX's persistent compilation cache, so that a rerun skips most of "
+                   "the compiling (default $JAX_COMPILATION_CACHE_DIR, else "
+                   "~/.cache/jax4wis/xla; 'none': off)")
     r.add_argument("--host-devices", type=int, default=None, metavar="N",
                    help="split the CPU into N XLA devices; the batches are sharded over them "
                    "(default: one per core; 1: off; ignored if XLA_FLAGS sets a count)")
@@ -466,8 +470,21 @@ def _cmd_tune_controller(a):
     return 0
 
 
+def _compile_cache(path):
+    """Keep compiled programs on disk at ``path`` (None: the default; 'none': off)."""
+    import jax
+
+    if path == "none":
+        jax.config.update("jax_compilation_cache_dir", None)
+        return
+    path = path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "jax4wis", "xla")
+    jax.config.update("jax_compilation_cache_dir", path)
+
+
 def _cmd_reproduce(a):
     _host_devices(a.host_devices)
+    _compile_cache(a.compile_cache)
     from jax4wis.apps import reproduce
 
     if a.lstm_seeds < 1:

@@ -369,7 +369,10 @@ def _run(out_dir, cfg, progress, log, write):
         jax.clear_caches()
     if lstm_info is not None and len(seeds) > 1:
         lstm_info = {**lstm_info, "representative": rep}
+    t0 = time.perf_counter()
     results = _results(cfg, paper, noise, sweep, specs, lstm_info, seeds)
+    log(f"results: {len(specs)} sweep scenes labelled feasible or not "
+        f"({time.perf_counter() - t0:.0f} s)")
     if not write:
         return results
     # files: results.json (deterministic), timings.json, trajectories.npz, figures, report.md
@@ -378,8 +381,10 @@ def _run(out_dir, cfg, progress, log, write):
     np.savez_compressed(os.path.join(out_dir, "trajectories.npz"), **{
         f"{name}:{field}": np.asarray(v) for name, g in traj.items()
         for field, v in g._asdict().items()})
-    log("figures")
+    t0 = time.perf_counter()
+    log("figures ...")
     figures = plots.reproduce_figures(traj, results, out_dir) or ()
+    log(f"figures: {len(figures)} in {time.perf_counter() - t0:.0f} s")
     with open(os.path.join(out_dir, "report.md"), "w") as f:
         f.write(report(results, figures))
     timings["total_s"] = time.perf_counter() - t_start

@@ -44,19 +44,24 @@ def test_tracking_claim_on_clean_and_failed_runs():
     assert s.split(":")[0].endswith("holds here") and "EKF the car hit the obstacle" in s
     s = _tracking(_res(_m(0.1, hit=True), _m(0.1, left=True, frozen=100)))
     assert "cannot be tested" in s and "not compared" in s
-    assert "non-finite" in _tracking(_res(None, _m(0.5)))
+    s = _tracking(_res(None, _m(0.5)))   # a non-finite run counts as failed
+    assert "does not hold here" in s and "LSTM the car non-finite" in s
+    assert "holds here" in _tracking(_res(_m(0.5), None))
 
 
 def test_table_iii_claim_counts_channels_and_says_when_rmse_stops():
-    ps = _res(lstm=_m(fy=150.0, fx=120.0), ekf=_m(fy=300.0, fx=100.0, left=True,
-                                                  frozen=250))["paper_scene"]
+    ps = _res(lstm=_m(fy=150.0, fx=120.0), ekf=_m(fy=300.0, fx=100.0))["paper_scene"]
     s = rp.table_iii_claim(ps, PAPER, 10.0)
     # Fy lower on 4 wheels, Fx higher on 4: 4 of 8 is not a majority
     assert "does not hold" in s[0] and "4 of 8" in s[0] and "150 N against 300 N" in s[0]
     assert "paper 243 N against 741 N" in s[0]
-    assert "750 steps before it left the road at 7.5 s" in s[1]
     ps["4wisd-dyc/lstm"]["rmse_fx_N"]["FL"] = 50.0
     assert "holds here" in rp.table_iii_claim(ps, PAPER, 10.0)[0]
+    # a run that stopped early: its RMSE covers another window, so no verdict
+    ps["4wisd-dyc/ekf"] = _m(fy=300.0, fx=100.0, left=True, frozen=250)
+    s = rp.table_iii_claim(ps, PAPER, 10.0)
+    assert "cannot be tested here" in s[0]
+    assert "750 steps before it left the road at 7.5 s" in s[1]
 
 
 def test_noise_claim_and_outcomes():
@@ -121,11 +126,14 @@ def test_claims_over_seeds_count_each_network_and_the_table_gives_median_and_ran
                                             "relative_error_fx": dict.fromkeys(WHEELS, 0.5),
                                             "relative_error_fy": dict.fromkeys(WHEELS, 0.5)}}}
     s = " ".join(rp.seed_claims(res))
-    # Table III: seeds 0 and 2 beat the EKF in all 8 channels, seed 1 in 4 (Fx only)
-    assert "Table III claim holds for 2 of 3 (holds over seeds)" in s
+    # Table III: seeds 0 and 2 beat the EKF in all 8 channels; seed 1 left the road
+    assert "Table III claim holds for 2 of 3, does not for 0, cannot be tested for 1 " \
+           "(holds over seeds)" in s
     # tracking: seed 0 0.2 < 0.25 holds; seed 1 left the road: does not; seed 2 0.3: not
-    assert "tracking claim holds for 1 of 3, does not for 2" in s and "does not hold over" in s
+    assert "tracking claim holds for 1 of 3, does not for 2 (does not hold over" in s
     assert "noise claim (the LSTM more sensitive than the EKF) holds for 3 of 3" in s
+    assert rp._tally([True, None, None]) == ("holds for 1 of 3, does not for 0, cannot be "
+                                             "tested for 2 (is undecided over seeds)")
     text = rp.report(res)
     assert "| paper scene: max departure [m] | 0.20 [0.10-0.30] |" in text
     assert "| paper scene: runs that left the road or hit the obstacle | 1 of 3 |" in text

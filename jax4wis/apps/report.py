@@ -60,9 +60,8 @@ def _wins(ml, me):
 
 
 def tracking_verdict(ml, me) -> str:
-    """'holds', 'does not hold' or 'cannot be tested' (``tracking_claim``)."""
-    if ml is None or me is None:
-        return "cannot be tested"
+    """'holds', 'does not hold' or 'cannot be tested' (``tracking_claim``); a non-finite
+    run (None) counts as failed."""
     if clean(ml) and clean(me):
         return "holds" if ml["max_departure_m"] < me["max_departure_m"] else "does not hold"
     if clean(ml):
@@ -78,10 +77,13 @@ def table_iii_claim(ps, P, seconds) -> list[str]:
         return []
     wins = _wins(ml, me)
     fy_l, fy_e = _mean(ml["rmse_fy_N"]), _mean(me["rmse_fy_N"])
-    holds = wins >= 5   # a majority of the channels
+    # holds on a majority (5 or more) of the 8 channels; RMSEs over different windows
+    # (a run stopped early) are not compared
+    verdict = (("holds" if wins >= 5 else "does not hold") if clean(ml) and clean(me)
+               else "cannot be tested")
     pl, pe = (_mean(dict(enumerate(P["table_iii_rmse_N"][e]["fy"]))) for e in ("lstm", "ekf"))
     out = [f"The paper's claim that the LSTM estimates the tire forces better than the EKF "
-           f"(Table III: lower RMSE in 6 of 8 channels) {'holds' if holds else 'does not hold'}"
+           f"(Table III: lower RMSE in 6 of 8 channels; we ask 5 of 8) {verdict}"
            f" here: the LSTM is below the EKF in {wins} of 8 channels, mean Fy RMSE "
            f"{fy_l:.0f} N against {fy_e:.0f} N (paper {pl:.0f} N against {pe:.0f} N)."]
     stopped = [(n, m) for n, m in (("the EKF", me), ("the LSTM", ml))
@@ -97,22 +99,20 @@ def tracking_claim(ps, seconds) -> list[str]:
     than with the EKF (paper 0.32 m against 1.28 m). Holds only if the LSTM run stayed
     on the road and cleared the obstacle and departed less than the EKF run, or the EKF
     run failed where the LSTM run did not."""
-    me, ml = ps.get("4wisd-dyc/ekf"), ps.get("4wisd-dyc/lstm")
-    if me is None or ml is None:
-        if "4wisd-dyc/ekf" in ps and "4wisd-dyc/lstm" in ps:
-            return ["The tracking claim (Section V-B) cannot be tested: a run went non-finite."]
+    if "4wisd-dyc/ekf" not in ps or "4wisd-dyc/lstm" not in ps:
         return []
+    me, ml = ps["4wisd-dyc/ekf"], ps["4wisd-dyc/lstm"]
     head = "The paper's claim that 4WISD-DYC tracks better with the LSTM than with the EKF"
-    dep = (f"max departure {ml['max_departure_m']:.2f} m against {me['max_departure_m']:.2f} m;"
-           " paper 0.32 m and 1.28 m")
     verdict = tracking_verdict(ml, me)
     if clean(ml) and clean(me):
+        dep = (f"max departure {ml['max_departure_m']:.2f} m against "
+               f"{me['max_departure_m']:.2f} m; paper 0.32 m and 1.28 m")
         return [f"{head} {verdict} here: both runs stayed on the road and cleared the "
                 f"obstacle ({dep})."]
     said = f"{_said('the LSTM', ml, seconds)}, {_said('the EKF', me, seconds)}"
     return [f"{head} {verdict} here: {said}"
-            + (" (departures of a run that left the road stop at the edge, so they are not "
-               "compared)." if verdict == "cannot be tested" else ".")]
+            + (" (failed runs are not compared by their departures)."
+               if verdict == "cannot be tested" else ".")]
 
 
 def noise_claims(ps, nc, seconds) -> list[str]:
@@ -158,22 +158,33 @@ def seed_claims(res) -> list[str]:
         return []
     per = sd["per_seed"]
     n = len(per)
-    t3 = [p["paper_scene"] is not None and _wins(p["paper_scene"], me) >= 5 for p in per]
-    tr = [tracking_verdict(p["paper_scene"], me) for p in per]
+    # per network: True (holds), False (does not), None (cannot be tested: a run failed)
+    t3 = [_wins(p["paper_scene"], me) >= 5 if clean(p["paper_scene"]) and clean(me) else None
+          for p in per]
+    tr = [{"holds": True, "does not hold": False}.get(tracking_verdict(p["paper_scene"], me))
+          for p in per]
     out = [f"Over the {n} trained LSTMs (training seeds {res['lstm'].get('seeds')}): the "
-           f"Table III claim holds for {sum(t3)} of {n} "
-           f"({'holds' if 2 * sum(t3) > n else 'does not hold'} over seeds); the tracking "
-           f"claim holds for {tr.count('holds')} of {n}, does not for "
-           f"{tr.count('does not hold')}, cannot be tested for {tr.count('cannot be tested')} "
-           f"({'holds' if 2 * tr.count('holds') > n else 'does not hold'} over seeds)."]
-    ne = res["noise_cases"].get("ekf", {}).get("case2", {}).get("relative_error_fy")
+           f"Table III claim {_tally(t3)}; the tracking claim {_tally(tr)}."]
+    e2 = res["noise_cases"].get("ekf", {}).get("case2", {})
+    ne = e2.get("relative_error_fy")
     if ne:
-        rl = [p["noise_cases"].get("case2", {}).get("relative_error_fy") for p in per]
-        nz = [r is not None and _mean(r) > _mean(ne) for r in rl]
-        out.append(f"The noise claim (the LSTM more sensitive than the EKF) holds for "
-                   f"{sum(nz)} of {n} ({'holds' if 2 * sum(nz) > n else 'does not hold'} over "
-                   "seeds).")
+        nz = []
+        for p in per:
+            c2 = p["noise_cases"].get("case2", {})
+            ok = clean(c2.get("metrics")) and clean(e2.get("metrics")) and "relative_error_fy" in c2
+            nz.append(_mean(c2["relative_error_fy"]) > _mean(ne) if ok else None)
+        out.append(f"The noise claim (the LSTM more sensitive than the EKF) {_tally(nz)}.")
     return out
+
+
+def _tally(vs) -> str:
+    """'holds for 2 of 3, does not for 1 (holds over seeds)' of per-network verdicts
+    (None: cannot be tested): over seeds it holds, or does not, for more than half."""
+    n, k, no = len(vs), vs.count(True), vs.count(False)
+    over = "holds" if 2 * k > n else "does not hold" if 2 * no > n else "is undecided"
+    u = n - k - no
+    return (f"holds for {k} of {n}, does not for {no}"
+            + (f", cannot be tested for {u}" if u else "") + f" ({over} over seeds)")
 
 
 def seeds_table(res) -> list[str]:

@@ -127,7 +127,8 @@ def sweep_sentence(res) -> str:
     n_all = res["sweep"]["4wisd-dyc/oracle"]["summary"]["runs"]
     n = f["4wisd-dyc/oracle"]["runs"]
     ok = {k: v["on_road_no_collision_rate"] for k, v in f.items()}
-    hits = round(f["4wisd-dyc/oracle"]["collision_rate"] * n)
+    hits = round(f["4wisd-dyc/oracle"]["collision_rate"]      # a rate over the finite runs
+                 * (n - f["4wisd-dyc/oracle"]["nonfinite_runs"]))
     sd = res.get("lstm_seeds")
     if sd:
         r = sd["over_seeds"]["sweep_feasible"]["on_road_no_collision_rate"]
@@ -200,7 +201,7 @@ def paper_scene_notes(res) -> str:
            if "relative_error_fy" in nc[e]["case2"]}
     text = (f"Oracle forces with the other controllers: 4wis {_dep(ps, '4wis/oracle')}, fws "
             f"{_dep(ps, 'fws/oracle')}. At the end of every paper-scene run the toe (left "
-            f"minus right steer, each axle) is at most {toe:.1g} deg. Noise (4wisd-dyc, cases "
+            f"minus right steer, each axle) is at most {toe:.2g} deg. Noise (4wisd-dyc, cases "
             f"1 / 2): " + ", ".join(parts) + ". Case-2 mean Fy relative error (eq. 58): "
             + ", ".join(f"{v:.2f} ({k})" for k, v in rel.items()) + ".")
     return _fill(text)
@@ -216,11 +217,11 @@ def targets(res) -> str:
     f = res["sweep"]["4wisd-dyc/oracle"]["summary"]["feasible"]
     n = f["runs"]
     toe = max(mm["final_toe_deg"] for mm in res["paper_scene"].values() if mm is not None)
-    hits = round(f["collision_rate"] * n)
+    hits = round(f["collision_rate"] * (n - f["nonfinite_runs"]))   # over the finite runs
     rows = [("paper scene: max departure", "at most 0.2 m", f"{m['max_departure_m']:.2f} m",
              m["max_departure_m"] <= 0.2),
             ("paper scene: collision", "none", _yes(m["collision"]), not m["collision"]),
-            ("paper scene: toe at the end, every run", "under 0.5 deg", f"{toe:.1g} deg",
+            ("paper scene: toe at the end, every run", "under 0.5 deg", f"{toe:.2g} deg",
              toe < 0.5),
             ("sweep, feasible: on the road", "at least 95 %",
              f"{100 * (1 - f['left_road_rate']):.1f} %", 1 - f["left_road_rate"] >= 0.95),
@@ -269,7 +270,7 @@ def estimator_targets(res) -> str:
              not any(bad_noise.values())),
             (f"noise case 1: LSTM max departure ({who})", "at most 0.6 m", f"{c1:.2f} m",
              c1 <= 0.6),
-            ("sweep, feasible, case 1: left road, LSTM against oracle", "within 5 points",
+            ("sweep, feasible, case 1: left road, LSTM against oracle", "at most 5 points above",
              f"{100 * lr_l:.1f} % against {100 * lr_o:.1f} %", lr_l - lr_o <= 0.05),
             (f"paper scene: LSTM max side-slip error ({who})", "under 1 deg",
              f"{beta:.2f} deg", beta < 1.0)]
@@ -309,9 +310,12 @@ def claims_sentence(res) -> str:
     per = ([(p["paper_scene"], p["noise_cases"]) for p in sd["per_seed"]] if sd else
            [(res["paper_scene"]["4wisd-dyc/lstm"], res["noise_cases"].get("lstm", {}))])
     ne = res["noise_cases"].get("ekf", {}).get("case2", {}).get("relative_error_fy")
-    t3 = sum(m is not None and rp._wins(m, me) >= 5 for m, _ in per)
+    e2 = res["noise_cases"].get("ekf", {}).get("case2", {})
+    # counted as holding only where the runs compared stayed on the road (report.py)
+    t3 = sum(rp.clean(m) and rp.clean(me) and rp._wins(m, me) >= 5 for m, _ in per)
     tr = sum(rp.tracking_verdict(m, me) == "holds" for m, _ in per)
     nz = sum(bool(ne) and "relative_error_fy" in nc.get("case2", {})
+             and rp.clean(nc["case2"].get("metrics")) and rp.clean(e2.get("metrics"))
              and rp._mean(nc["case2"]["relative_error_fy"]) > rp._mean(ne) for _, nc in per)
     n = len(per)
     v = lambda k: "holds" if 2 * k > n else "does not hold"  # noqa: E731
@@ -328,7 +332,8 @@ def lstm_seeds(res) -> str:
 
     lines = seeds_table(res)
     if not lines:
-        return "One LSTM (the shipped one): no spread over training seeds.\n"
+        src = (res.get("lstm") or {}).get("source", "?")
+        return f"One LSTM ({src}): no spread over training seeds.\n"
     return "\n".join(lines[2:]).strip() + "\n"
 
 

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax4wis import closed_loop, dyc, feasibility, metrics, mpc, scenarios, sharding, units
-from jax4wis.apps.report import report
+from jax4wis.apps.report import clean, report
 from jax4wis.params import WHEELS, VehicleParams
 
 ESTIMATORS = ("none", "ekf", "ekf-mf", "lstm", "oracle")
@@ -477,10 +477,6 @@ def spread(values):
             if v else None)
 
 
-def _failed(m):
-    return m is None or bool(m["collision"] or m["left_road"])
-
-
 def over_seeds(seeds, specs, labels):
     """Each trained LSTM's numbers (``per_seed``) and their ``spread`` (``over_seeds``):
     the paper scene, the noise cases and the sweep's feasible scenes."""
@@ -496,7 +492,7 @@ def over_seeds(seeds, specs, labels):
         "max_beta_error_deg": spread(get(ps, "max_beta_error_deg")),
         **{f: {w: spread([None if m is None else m[f][w] for m in ps]) for w in WHEELS}
            for f in ("rmse_fx_N", "rmse_fy_N")},
-        "failed_runs": sum(map(_failed, ps))}, "noise_cases": {}, "sweep_feasible": {
+        "failed_runs": sum(not clean(m) for m in ps)}, "noise_cases": {}, "sweep_feasible": {
         k: spread([p["sweep_feasible"][k] for p in per])
         for k in ("on_road_no_collision_rate", "collision_rate", "left_road_rate",
                   "median_max_departure_m")}}
@@ -511,5 +507,5 @@ def over_seeds(seeds, specs, labels):
         out["noise_cases"][case] = {"max_departure_m": spread(get(ms, "max_departure_m")),
                                     "mean_relative_error_fx": rel["fx"],
                                     "mean_relative_error_fy": rel["fy"],
-                                    "failed_runs": sum(map(_failed, ms))}
+                                    "failed_runs": sum(not clean(m) for m in ms)}
     return {"per_seed": per, "over_seeds": out}

@@ -282,14 +282,14 @@ def estimator_targets(res) -> str:
 
 def sweep_failures(res) -> str:
     """docs/reproduce.md: every feasible sweep scene 4wisd-dyc with oracle forces failed."""
+    from jax4wis.apps.report import outcome
+
     lines = []
     for r in res["sweep"]["4wisd-dyc/oracle"]["runs"]:
         m, sp, lb = r["metrics"], r["scenario"], r["feasibility"]
         if not lb["feasible"] or (m and not (m["collision"] or m["left_road"])):
             continue
-        what = "non-finite" if m is None else " and ".join(
-            w for w, k in (("hit the obstacle", "collision"), ("left the road", "left_road"))
-            if m[k])
+        what = outcome(m)
         side = ("" if sp.get("patch_y1_m", 1e6) > 1e5 and sp.get("patch_y0_m", -1e6) < -1e5
                 else ", split-mu")
         lines.append(f"- {what}: {sp['speed_kmh']:.0f} km/h, obstacle at "

@@ -25,10 +25,26 @@ def _cross(a, b):
 
 
 def _hull_area(pts):
-    """Area of the convex hull of (N, 2) points (Andrew's monotone chain)."""
+    """Area of the convex hull of (N, 2) points (Andrew's monotone chain).
+
+    Points strictly inside the polygon of the extreme points in eight directions cannot
+    be hull vertices and are dropped first (Akl-Toussaint), so the Python chain runs over
+    a few dozen points instead of a whole run's thousand."""
     pts = np.unique(np.asarray(pts, np.float64), axis=0)
     if len(pts) < 3:
         return 0.0
+    x, y = pts[:, 0], pts[:, 1]
+    # extreme points in counter-clockwise order of their directions
+    ext = [np.argmax(x), np.argmax(x + y), np.argmax(y), np.argmax(y - x),
+           np.argmin(x), np.argmin(x + y), np.argmin(y), np.argmax(x - y)]
+    ring = [i for k, i in enumerate(ext) if i != ext[k - 1]]
+    if len(ring) >= 3:
+        poly = pts[ring]
+        edge = np.roll(poly, -1, axis=0) - poly
+        rel = pts[:, None, :] - poly[None, :, :]
+        inside = np.all(edge[None, :, 0] * rel[..., 1] - edge[None, :, 1] * rel[..., 0] > 0,
+                        axis=1)
+        pts = pts[~inside]
     pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]
 
     def half(points):

@@ -33,6 +33,14 @@ def shard_batch(tree, n):
     return tree, m
 
 
+def batch_sharding():
+    """The sharding of ``shard_batch``'s leaves (leading axis over every device), for a
+    jitted function's ``out_shardings``; None on one device (the compiler's choice)."""
+    if len(jax.devices()) == 1:
+        return None
+    return jax.sharding.NamedSharding(_mesh(), jax.sharding.PartitionSpec("batch"))
+
+
 def _place(tree, spec):
     """Every leaf as a global array over all devices with ``spec``, each process filling
     only its own devices' shards from its host copy."""

@@ -60,8 +60,19 @@ def test_metrics_rederived_from_the_log(straight_runs):
 
 
 def test_hull_area_matches_scipy():
-    pts = np.random.default_rng(0).normal(size=(200, 2))
-    assert metrics._hull_area(pts) == pytest.approx(ConvexHull(pts).volume, rel=1e-12)
+    """Random clouds, a phase-portrait-like curve, points on a square's edges (many on
+    the hull, where the interior filter must keep them) and a handful of points."""
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 10.0, 1001)
+    s, one, zero = rng.uniform(size=(4, 50)), np.ones(50), np.zeros(50)
+    square = np.concatenate([np.stack(e, 1) for e in ((s[0], zero), (one, s[1]), (s[2], one),
+                                                      (zero, s[3]))] + [rng.uniform(size=(100, 2))])
+    clouds = [rng.normal(size=(200, 2)), rng.normal(size=(5, 2)),
+              np.stack([0.02 * np.sin(t) * np.exp(-0.1 * t), 0.05 * np.cos(3 * t)], 1),
+              square, rng.uniform(size=(2000, 2)) * [1e-3, 1e2]]
+    for pts in clouds:
+        assert metrics._hull_area(pts) == pytest.approx(ConvexHull(pts).volume, rel=1e-12)
+    assert metrics._hull_area(np.stack([t, 2 * t], 1)) == 0.0   # collinear
 
 
 def test_box_clearance_closed_forms():

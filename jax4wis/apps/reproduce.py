@@ -178,10 +178,15 @@ def runner(controller, estimator, n_steps, noisy):
     key = (cfg, chunk)
     if key not in _RUNNERS:
         params = VehicleParams()
+        # over several devices, every output sharded over the batch as the scenarios are:
+        # left to the compiler, ``start``'s carry came out placed unlike ``advance``'s, and
+        # the second piece compiled the whole loop again (30 s per stage on 2 CPU cores)
+        out = sharding.batch_sharding()
         start = jax.jit(jax.vmap(lambda sc, est: closed_loop.init(params, sc, cfg, est),
-                                 in_axes=(0, None)))
+                                 in_axes=(0, None)), out_shardings=out)
         advance = jax.jit(jax.vmap(lambda sc, c, est: closed_loop.run(
-            params, WEIGHTS, sc, c, chunk, cfg, est), in_axes=(0, 0, None)))
+            params, WEIGHTS, sc, c, chunk, cfg, est), in_axes=(0, 0, None)),
+            out_shardings=out)
         _RUNNERS[key] = (start, advance, chunk)
     return _RUNNERS[key]
 

@@ -138,3 +138,17 @@ def test_claims_over_seeds_count_each_network_and_the_table_gives_median_and_ran
     assert "| paper scene: max departure [m] | 0.20 [0.10-0.30] |" in text
     assert "| paper scene: runs that left the road or hit the obstacle | 1 of 3 |" in text
     assert "median network (by paper-scene departure; seed 2)" in text
+
+
+def test_the_tuning_stage_is_said_with_its_numbers():
+    res = _res(lstm=_m(0.2), ekf=_m(0.5))
+    res["lstm"] = {"source": "tuned", "seeds": [0, 1, 2], "train_config": {"max_epochs": 15},
+                   "tuning": {
+        "trials": 10, "initial_trials": 4, "failed_trials": 1, "space": "quick", "trial_epochs": 3,
+        "best_trial": 6, "best_val_rmse_N": 181.04,
+        "best_params": {"mini_batch_size": 12, "initial_learning_rate": 0.00412}}}
+    text = rp.report(res)
+    assert ("10 trials over the quick space (4 quasi-random, then GP-EI proposals; 1 "
+            "failed)") in text
+    assert "181.0 N at trial 7: initial_learning_rate 0.00412, mini_batch_size 12." in text
+    assert "for 15 epochs instead of the trials' 3" in text and "3 networks trained" in text

@@ -265,6 +265,46 @@ def test_host_cpu_request_keeps_a_set_count_and_a_started_jax(monkeypatch):
     assert hostcpu.request(2) is None and os.environ["XLA_FLAGS"] == "--foo"
 
 
+def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
+        data, tmp_path, monkeypatch):
+    """``reproduce``'s LSTM stage with GP-EI (what the main job runs, on a small space):
+    its quasi-random trials (shortened trainings), every seed trained
+    with the configuration found at the stage's own length (the learning-rate schedule
+    stretched with it) and its own seed, the Fig. 7 analogue written, the tuning
+    recorded."""
+    import shutil
+
+    from jax4wis import bayesopt as bo
+    from jax4wis.apps import reproduce, tune_lstm
+
+    space = bo.Space((bo.Real("initial_learning_rate", 0.003, 0.03, log=True),
+                      bo.Integer("max_epochs", 1, 2), bo.Integer("mini_batch_size", 4, 5)))
+    monkeypatch.setitem(tune_lstm.SPACES, "budget", lambda: space)
+    out = tmp_path / "rep"
+    shutil.copytree(data, out / "lstm-data")      # the stage's data, already made
+    n = reproduce.BO_INITIAL   # the GP-EI proposals that follow are bayesopt's (tested there)
+    cfg = reproduce.ReproduceConfig(bo_trials=n, lstm_seeds=2, epochs=3, seed=5)
+    ests, info = reproduce._lstm(cfg, str(out), False, lambda m: None)
+    assert len(ests) == 2 and info["source"] == "tuned" and info["seeds"] == [5, 6]
+    trials = bo.load_log(str(out / "lstm-tune" / "trials.jsonl"))[1]
+    assert [t.phase for t in trials] == ["initial"] * n
+    assert bo.log_config(str(out / "lstm-tune" / "trials.jsonl")).n_initial == n
+    best = min((t for t in trials if t.status == "ok"), key=lambda t: t.value)
+    t = info["tuning"]
+    assert (t["trials"], t["best_trial"], t["best_val_rmse_N"]) == (n, best.index, best.value)
+    assert t["best_params"] == best.params and t["trial_epochs"] == best.params["max_epochs"]
+    found = json.load(open(out / "lstm-tune" / "best_config.json"))["train_config"]
+    assert found["initial_learning_rate"] == pytest.approx(best.params["initial_learning_rate"])
+    # every seed: the configuration found, 3 epochs, its drops stretched by 3 / trial epochs
+    want = {**found, "max_epochs": 3,
+            "drop_period": max(1, round(found["drop_period"] * 3 / found["max_epochs"]))}
+    for k, run in enumerate(("lstm-run", "lstm-run-1")):
+        got = json.load(open(out / run / "train_config.json"))["train_config"]
+        assert got == {**want, "seed": 5 + k}, run
+    assert info["train_config"] == {**want, "seed": "seed + k"}
+    assert os.path.getsize(out / reproduce.FIG7) > 0 and t["figure"] == reproduce.FIG7
+
+
 def test_tune_runs_trials_records_failures_and_resumes(data, tmp_path):
     """GP-EI tuning over two hyperparameters with ``jax4wis.apps.tune_lstm``: a mini-batch larger
     than the training windows (40) fails with its reason and the search goes on; the best

@@ -276,13 +276,17 @@ def _build_parser():
                    "Table II's ranges (each a 500-700-epoch training: days on a CPU), 1024 "
                    "sweep scenarios")
     r.add_argument("--bo-trials", type=int, default=None,
-                   help="tune the LSTM by this many GP-EI trials first (default 0; --full 100)")
+                   help="tune the LSTM's eight hyperparameters (Table II) by this many "
+                   "GP-EI trials first, each a shortened training (default 8, 2-4 epochs; "
+                   "--full 100 over Table II's ranges), then train the seeds with the "
+                   "configuration found at full length; draws the Fig. 7 analogue. 0: no "
+                   "tuning, the default configuration")
     r.add_argument("--pretrained", action="store_true",
                    help="use the shipped LSTM instead of training one")
     r.add_argument("--lstm-seeds", type=int, default=3, metavar="N",
                    help="train N LSTMs with training seeds seed..seed+N-1 on the same data "
                    "(default 3; one trained network is one sample): the report gives their "
-                   "median and range; ignored with --pretrained or --bo-trials")
+                   "median and range; ignored with --pretrained")
     r.add_argument("--sweep", type=int, default=None,
                    help="sweep scenarios per estimator (default 256; --full 1024)")
     r.add_argument("--seconds", type=_duration(), default=10.0,
@@ -315,7 +319,8 @@ def _build_parser():
                        description="Tune the LSTM's eight training hyperparameters (Table II) "
                        "by GP-EI Bayesian optimisation; each trial trains on --data and scores "
                        "the best validation RMSE [N]. --space paper uses Table II's ranges "
-                       "(hours per trial on a CPU), --space quick CPU-sized ones. Writes "
+                       "(hours per trial on a CPU), --space quick CPU-sized ones, --space budget the "
+                       "shortened trainings of reproduce's tuning stage. Writes "
                        "trials.jsonl (every trial, before the next starts), trials/NNN/, "
                        "best_config.json, best/ and bo_progress.png (like the paper's Fig. 7). "
                        "The same command again resumes; a failed trial is recorded with its "
@@ -323,7 +328,7 @@ def _build_parser():
     t.add_argument("--data", required=True, metavar="DIR", help="training data set folder")
     t.add_argument("--out", required=True, metavar="RUN", help="run folder (created or resumed)")
     t.add_argument("--trials", type=_count, required=True, help="total number of trials")
-    t.add_argument("--space", choices=("quick", "paper"), default="quick")
+    t.add_argument("--space", choices=("quick", "budget", "paper"), default="quick")
     t.add_argument("--seed", type=_seed, default=0, help="seed (default 0)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--host-devices", type=int, default=None, metavar="N",

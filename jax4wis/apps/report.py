@@ -324,6 +324,23 @@ def _sweep_table(sweep):
     return lines
 
 
+def tuning_sentence(lstm: dict) -> str:
+    """What the GP-EI stage did and found (``results["lstm"]["tuning"]``)."""
+    t = lstm["tuning"]
+    par = ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                    for k, v in sorted(t["best_params"].items()))
+    return (f"Hyperparameters tuned by GP-EI (the paper's Section II-B, Fig. 7): "
+            f"{t['trials']} trials over the {t['space']} space ({t['initial_trials']} "
+            f"quasi-random, then GP-EI proposals; {t['failed_trials']} failed), each a "
+            f"training scored by its best validation RMSE; the best, "
+            f"{t['best_val_rmse_N']:.1f} N at trial {t['best_trial'] + 1}: {par}. Every "
+            "seed was trained with that configuration" + (
+                "." if t["space"] == "paper" else
+                f" for {lstm['train_config']['max_epochs']} epochs instead of the trials' "
+                f"{t['trial_epochs']} (shortened trainings, so that the stage fits the main "
+                "job), its learning-rate drops stretched to match."))
+
+
 def report(res, figures=()) -> str:
     """report.md from the results dict (``reproduce.run``'s) and the figures written
     (``plots.reproduce_figures``'s list of {file, title, paper}), each embedded."""
@@ -344,6 +361,8 @@ def report(res, figures=()) -> str:
                   + ("; one trained network is one sample." if n == 1 else
                      f"; {n} networks trained with different seeds: the claims below are "
                      "judged on each, and the other tables show the median one."), ""]
+        if lstm.get("tuning"):
+            lines += [tuning_sentence(lstm), ""]
     lines += ["## The paper's claims", ""]
     claims = (table_iii_claim(ps, P, seconds) + tracking_claim(ps, seconds)
               + noise_claims(ps, nc, seconds))

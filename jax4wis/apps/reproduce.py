@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import tempfile
 import time
 
@@ -71,12 +72,18 @@ class ReproduceConfig:
       data_scenarios, data_seconds: closed-loop training runs for the LSTM.
       epochs: LSTM training epochs (other hyperparameters: ``training.TrainConfig``),
         when ``bo_trials`` is 0.
-      bo_trials, bo_space: > 0 tunes the LSTM's eight hyperparameters by GP-EI
-        (``jax4wis.apps.tune_lstm``, space "quick" or "paper") and uses the best trial's estimator.
-      pretrained: use the shipped LSTM instead of training one.
-      lstm_seeds: LSTMs trained (training seeds ``seed`` + 0, 1, ...; one data set): each
-        runs the LSTM stage, the report gives their median and range and the figures
-        show the median one (``median_index``); one with ``pretrained`` or ``bo_trials``.
+      bo_trials, bo_space: > 0 tunes the LSTM's eight hyperparameters (Table II) by GP-EI
+        first (``jax4wis.apps.tune_lstm``; ``BO_INITIAL`` quasi-random trials, then
+        GP-EI proposals) and trains the seeds with the configuration it found; its trials
+        are drawn like the paper's Fig. 7 (``FIG7``). Space "budget" (the default) or
+        "quick": shortened trainings, the seeds then trained for ``epochs`` with the
+        schedule stretched (``tune_lstm.scaled_to``); "paper" (``full``): Table II's
+        ranges, the best trial is the first seed. 0: no tuning, ``epochs`` and
+        ``TrainConfig``'s defaults.
+      pretrained: use the shipped LSTM instead of training one (no data, no tuning).
+      lstm_seeds: LSTMs trained (training seeds ``seed`` + 0, 1, ...; one data set, one
+        configuration): each runs the LSTM stage, the report gives their median and range
+        and the figures show the median one (``median_index``); one with ``pretrained``.
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
       all_pairs: fws and 4wis on the paper scene with every estimator, not only with
@@ -90,8 +97,8 @@ class ReproduceConfig:
     data_scenarios: int = 96
     data_seconds: float = 10.0
     epochs: int = 15
-    bo_trials: int = 0
-    bo_space: str = "quick"
+    bo_trials: int = 8
+    bo_space: str = "budget"
     pretrained: bool = False
     lstm_seeds: int = 3
     controllers: tuple = closed_loop.CONTROLLERS
@@ -231,7 +238,17 @@ def relative_error(rmse_p, rmse_n):
     return {w: abs(rmse_p[w] - rmse_n[w]) / rmse_n[w] for w in rmse_n}
 
 
+#: the main job's GP-EI stage: quasi-random trials before GP-EI proposes (of ``bo_trials``)
+BO_INITIAL = 4
+#: the Fig. 7 analogue reproduce writes beside its other figures
+FIG7 = "fig07_lstm_tuning.png"
+
+
 def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
+    """The LSTM stage: [estimators], info. Data, then (``bo_trials`` > 0) GP-EI over the
+    eight hyperparameters, then ``lstm_seeds`` trainings with the configuration found
+    (the best trial is seed ``seed``'s training with it, so it is reused) or, without
+    tuning, with ``TrainConfig``'s defaults and ``epochs``."""
     from jax4wis import loopdata, lstm, training
 
     if cfg.pretrained:
@@ -246,31 +263,59 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
         loopdata.generate(data, cfg.data_scenarios, cfg.data_seconds, cfg.seed,
                           controllers=("4wisd-dyc",), chunk=min(64, cfg.data_scenarios),
                           progress=progress)
+    info, tuned = {}, None
     if cfg.bo_trials > 0:
         from jax4wis.apps import tune_lstm
 
-        log(f"tuning the LSTM: {cfg.bo_trials} GP-EI trials, {cfg.bo_space} space")
-        s = tune_lstm.tune(data, os.path.join(out_dir, "lstm-tune"), cfg.bo_trials,
-                      space=cfg.bo_space, seed=cfg.seed, progress=progress)
+        tune_dir = os.path.join(out_dir, "lstm-tune")
+        log(f"tuning the LSTM: {cfg.bo_trials} GP-EI trials ({min(BO_INITIAL, cfg.bo_trials)} "
+            f"quasi-random first), {cfg.bo_space} space")
+        t0 = time.perf_counter()
+        # hyperparameters the space leaves out keep the untuned run's values
+        s = tune_lstm.tune(data, tune_dir, cfg.bo_trials, space=cfg.bo_space, seed=cfg.seed,
+                           progress=progress, base=training.TrainConfig(max_epochs=cfg.epochs),
+                           n_initial=min(BO_INITIAL, cfg.bo_trials))
         if s.get("best_trial") is None:
             raise RuntimeError("every tuning trial failed; see lstm-tune/summary.json")
-        est, _ = lstm.load(os.path.join(out_dir, "lstm-tune", "best"))
-        return [est], {"source": "tuned", "seeds": [cfg.seed], "path": "lstm-tune (in the output folder)",
-                     "best_params": s["best_params"],
-                     "best_val_rmse_N": s["best_value_val_rmse_N"], "trials": s["trials"],
-                     "failed_trials": s["failed"]}
+        with open(os.path.join(tune_dir, "best_config.json")) as f:
+            found = training.TrainConfig.from_json(json.load(f)["train_config"])
+        # the paper-scale space's trials are full trainings, the best one the first seed;
+        # the others' are shortened: the seeds train for ``epochs`` with its schedule
+        full = cfg.bo_space == "paper"
+        base = found if full else tune_lstm.scaled_to(found, cfg.epochs)
+        log(f"tuning: best validation RMSE {s['best_value_val_rmse_N']:.1f} N (trial "
+            f"{s['best_trial'] + 1} of {s['trials']}, {s['failed']} failed) in "
+            f"{time.perf_counter() - t0:.0f} s")
+        tuned = os.path.join(tune_dir, "best") if full else None
+        shutil.copyfile(os.path.join(tune_dir, "bo_progress.png"), os.path.join(out_dir, FIG7))
+        info["tuning"] = {"trials": s["trials"], "failed_trials": s["failed"],
+                          "trial_epochs": found.max_epochs,
+                          "initial_trials": min(BO_INITIAL, cfg.bo_trials),
+                          "space": s["space"], "best_trial": s["best_trial"],
+                          "best_params": s["best_params"],
+                          "best_val_rmse_N": s["best_value_val_rmse_N"],
+                          "path": "lstm-tune (in the output folder)", "figure": FIG7}
+    else:
+        base = training.TrainConfig(max_epochs=cfg.epochs)
     ests, runs = [], []
     for k in range(cfg.lstm_seeds):
-        tcfg = training.TrainConfig(max_epochs=cfg.epochs, seed=cfg.seed + k)
-        log(f"training LSTM {k + 1} of {cfg.lstm_seeds} (seed {tcfg.seed}): {cfg.epochs} epochs")
+        tcfg = dataclasses.replace(base, seed=cfg.seed + k)
+        if k == 0 and tuned is not None:   # the best trial: this seed, this configuration
+            ests.append(lstm.load(tuned)[0])
+            runs.append({"path": "lstm-tune/best (in the output folder)",
+                         "best_val_rmse_N": info["tuning"]["best_val_rmse_N"]})
+            continue
+        log(f"training LSTM {k + 1} of {cfg.lstm_seeds} (seed {tcfg.seed}): "
+            f"{tcfg.max_epochs} epochs" + (", the tuned configuration" if cfg.bo_trials else ""))
         run = os.path.join(out_dir, "lstm-run" if k == 0 else f"lstm-run-{k}")
         summary = training.train(data, run, tcfg, resume=True, progress=progress)
         ests.append(lstm.load(os.path.join(run, "best"))[0])
         runs.append({"path": f"{os.path.basename(run)} (in the output folder)",
                      "best_val_rmse_N": summary["best_val_rmse_N"],
                      "best_iteration": summary["best_iteration"]})
-    return ests, {"source": "trained", "seeds": [cfg.seed + k for k in range(cfg.lstm_seeds)],
-                  "train_config": {**tcfg.to_json(), "seed": "seed + k"}, "runs": runs}
+    return ests, {"source": "tuned" if cfg.bo_trials else "trained",
+                  "seeds": [cfg.seed + k for k in range(cfg.lstm_seeds)],
+                  "train_config": {**base.to_json(), "seed": "seed + k"}, "runs": runs, **info}
 
 
 def median_index(ms):
@@ -388,7 +433,12 @@ def _run(out_dir, cfg, progress, log, write):
         for field, v in g._asdict().items()})
     t0 = time.perf_counter()
     log("figures ...")
-    figures = plots.reproduce_figures(traj, results, out_dir) or ()
+    figures = list(plots.reproduce_figures(traj, results, out_dir) or ())
+    tuning = (lstm_info or {}).get("tuning")
+    if tuning:
+        figures.insert(0, {"file": FIG7, "paper": "Fig. 7",
+                           "title": f"GP-EI tuning of the LSTM: best validation RMSE per trial "
+                                    f"({tuning['trials']} trials, {tuning['space']} space)"})
     log(f"figures: {len(figures)} in {time.perf_counter() - t0:.0f} s")
     with open(os.path.join(out_dir, "report.md"), "w") as f:
         f.write(report(results, figures))

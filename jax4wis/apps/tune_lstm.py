@@ -3,8 +3,9 @@
 and its objective the best validation RMSE [N] (mean over the eight force channels).
 
 Spaces: ``paper`` (Table II's ranges; sequence length there is in samples at the paper's
-1 kHz and is converted to the data's rate, the same duration) and ``quick`` (the default,
-CPU-sized: a few epochs, short sequences). A run folder holds::
+1 kHz and is converted to the data's rate, the same duration), ``quick`` (the default,
+CPU-sized: a few epochs, short sequences) and ``budget`` (``reproduce``'s stage: 2-4
+epochs, few iterations each). A run folder holds::
 
     trials.jsonl       the optimiser's log (written before the next trial starts)
     trials/NNN/        each trial's training run (resumable, like ``jax4wis train``)
@@ -43,6 +44,32 @@ def quick_space() -> bo.Space:
     ))
 
 
+def budget_space() -> bo.Space:
+    """The main job's ranges (``jax4wis reproduce``): trainings short enough that a GP-EI
+    stage of a few trials fits its minutes on a 2-core CPU (2-4 epochs; mini-batches and
+    sequences from the default up, which make few iterations per epoch). The trials rank
+    the other six hyperparameters at that length; reproduce then trains its seeds with
+    them at its own number of epochs (``scaled_to``)."""
+    return bo.Space((
+        bo.Integer("max_epochs", 2, 4),
+        bo.Integer("validation_frequency", 3, 10),
+        bo.Real("gradient_threshold", 0.5, 1.5),
+        bo.Real("initial_learning_rate", 0.001, 0.01, log=True),
+        bo.Integer("drop_period", 1, 2),
+        bo.Real("drop_factor", 0.2, 0.4),
+        bo.Integer("mini_batch_size", 16, 48),
+        bo.Integer("sequence_length", 100, 400),
+    ))
+
+
+def scaled_to(cfg: training.TrainConfig, epochs: int) -> training.TrainConfig:
+    """``cfg`` trained for ``epochs`` epochs instead, its learning-rate schedule stretched
+    with it (the drop period scaled by the same factor, at least 1 epoch): the tuned
+    configuration of a shortened trial at a full training's length."""
+    period = max(1, int(round(cfg.drop_period * epochs / cfg.max_epochs)))
+    return dataclasses.replace(cfg, max_epochs=int(epochs), drop_period=period)
+
+
 def paper_lstm_space() -> bo.Space:
     """The paper's eight LSTM hyperparameters and ranges (Table II).
 
@@ -63,7 +90,7 @@ def paper_lstm_space() -> bo.Space:
     ))
 
 
-SPACES = {"quick": quick_space, "paper": paper_lstm_space}
+SPACES = {"quick": quick_space, "budget": budget_space, "paper": paper_lstm_space}
 
 
 def train_config(params: dict, space: str, rate_hz: float, seed: int = 0,
@@ -84,10 +111,12 @@ def train_config(params: dict, space: str, rate_hz: float, seed: int = 0,
 
 
 def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
-         progress: bool = True, base: training.TrainConfig | None = None) -> dict:
+         progress: bool = True, base: training.TrainConfig | None = None,
+         n_initial: int | None = None) -> dict:
     """Run (or resume) a tuning run; returns a summary dict. ``space``: a name from
     ``SPACES`` or a ``bayesopt.Space`` over (a subset of) the eight names; names it
-    leaves out keep ``base``'s values."""
+    leaves out keep ``base``'s values. ``n_initial``: quasi-random trials before GP-EI
+    proposes (default ``bayesopt.BOConfig``'s)."""
     if isinstance(space, bo.Space):
         dims, space_name = space, "custom"
     elif space in SPACES:
@@ -116,7 +145,7 @@ def tune(data_dir, out_dir, trials: int, space: str = "quick", seed: int = 0,
         return float(s["best_val_rmse_N"])
 
     res = bo.minimize(objective, dims, trials, seed=seed, log_path=log_path,
-                      progress=progress, abort_on=(datagen.DataError,))
+                      progress=progress, n_initial=n_initial, abort_on=(datagen.DataError,))
     ok = [t for t in res.trials if t.status == "ok"]
     summary = {"trials": len(res.trials), "failed": len(res.trials) - len(ok),
                "space": space_name, "seed": seed, "best_value_val_rmse_N": res.best_value,

@@ -60,6 +60,17 @@ _CONFIG = "config.json"
 _STD_FLOOR = 1e-6  # [SI] a channel whose std is below this carries no information: std 1
 
 
+#: named input sets: the paper's five IMU signals (Table VI, its claim that an IMU
+#: suffices) and the loop's own signals, what a car with in-wheel motors and steer-by-wire
+#: also knows: accelerations, speed, wheel speeds and its last steer and torque commands
+#: (vy, which no sensor reads, left out)
+INPUT_SETS = {
+    "imu": sensors.IMU_CHANNELS,
+    "extended": sensors.IMU_CHANNELS + ("ax", "ay", "vx")
+    + tuple(f"omega_{w}" for w in ("FL", "FR", "RL", "RR")) + sensors.GROUPS["inputs"],
+}
+
+
 def _all_channels():
     return tuple(c for names in sensors.GROUPS.values() for c in names)
 

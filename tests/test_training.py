@@ -271,7 +271,7 @@ def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
     its quasi-random trials (shortened trainings), every seed trained
     with the configuration found at the stage's own length (the learning-rate schedule
     stretched with it) and its own seed, the Fig. 7 analogue written, the tuning
-    recorded."""
+    recorded; here with the extended input set."""
     import shutil
 
     from jax4wis import bayesopt as bo
@@ -283,7 +283,8 @@ def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
     out = tmp_path / "rep"
     shutil.copytree(data, out / "lstm-data")      # the stage's data, already made
     n = reproduce.BO_INITIAL   # the GP-EI proposals that follow are bayesopt's (tested there)
-    cfg = reproduce.ReproduceConfig(bo_trials=n, lstm_seeds=2, epochs=3, seed=5)
+    cfg = reproduce.ReproduceConfig(bo_trials=n, lstm_seeds=2, epochs=3, seed=5,
+                                    inputs="extended")
     ests, info = reproduce._lstm(cfg, str(out), False, lambda m: None)
     assert len(ests) == 2 and info["source"] == "tuned" and info["seeds"] == [5, 6]
     trials = bo.load_log(str(out / "lstm-tune" / "trials.jsonl"))[1]
@@ -301,7 +302,11 @@ def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
     for k, run in enumerate(("lstm-run", "lstm-run-1")):
         got = json.load(open(out / run / "train_config.json"))["train_config"]
         assert got == {**want, "seed": 5 + k}, run
-    assert info["train_config"] == {**want, "seed": "seed + k"}
+    assert info["train_config"] == {**want, "seed": "seed + k"} and info["inputs"] == "extended"
+    # the extended input set, in trials and seeds: 20 channels, the commands among them
+    assert found["lstm"]["input_channels"] == list(lstm.INPUT_SETS["extended"])
+    assert len(ests[1].config.input_channels) == 20
+    assert {"steer_cmd_FL", "torque_cmd_RR", "ay"} <= set(ests[1].config.input_channels)
     assert os.path.getsize(out / reproduce.FIG7) > 0 and t["figure"] == reproduce.FIG7
 
 

@@ -287,6 +287,11 @@ def _build_parser():
                    help="train N LSTMs with training seeds seed..seed+N-1 on the same data "
                    "(default 3; one trained network is one sample): the report gives their "
                    "median and range; ignored with --pretrained")
+    r.add_argument("--inputs", choices=("imu", "extended"), default="imu",
+                   help="the trained LSTMs' inputs: imu, the paper's five IMU signals "
+                   "(Table VI; default), or extended, also ax, ay, vx, the wheel speeds "
+                   "and the last steer and torque commands (what the loop itself knows); "
+                   "ignored with --pretrained")
     r.add_argument("--sweep", type=int, default=None,
                    help="sweep scenarios per estimator (default 256; --full 1024)")
     r.add_argument("--seconds", type=_duration(), default=10.0,
@@ -495,7 +500,7 @@ def _cmd_reproduce(a):
     if a.lstm_seeds < 1:
         raise UsageError(f"--lstm-seeds must be >= 1, got {a.lstm_seeds}")
     kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed,
-          "all_pairs": a.all_pairs, "lstm_seeds": a.lstm_seeds}
+          "all_pairs": a.all_pairs, "lstm_seeds": a.lstm_seeds, "inputs": a.inputs}
     if a.sweep is not None:
         if a.sweep < 0:
             raise UsageError(f"--sweep must be >= 0, got {a.sweep}")

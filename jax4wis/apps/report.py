@@ -356,8 +356,12 @@ def report(res, figures=()) -> str:
              "over the steps before the stop.", ""]
     if lstm:
         n = len(lstm.get("seeds") or [None])
+        inputs = {"imu": "the paper's five IMU signals",
+                  "extended": "the IMU signals, ax, ay, vx, the wheel speeds and the last "
+                              "steer and torque commands"}.get(lstm.get("inputs"))
         lines += [f"LSTM: {lstm.get('source', '?')}" + (f" ({lstm['path']})" if "path" in lstm
                                                         else "")
+                  + (f", inputs {lstm['inputs']} ({inputs})" if inputs else "")
                   + ("; one trained network is one sample." if n == 1 else
                      f"; {n} networks trained with different seeds: the claims below are "
                      "judged on each, and the other tables show the median one."), ""]

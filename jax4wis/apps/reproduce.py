@@ -84,6 +84,8 @@ class ReproduceConfig:
       lstm_seeds: LSTMs trained (training seeds ``seed`` + 0, 1, ...; one data set, one
         configuration): each runs the LSTM stage, the report gives their median and range
         and the figures show the median one (``median_index``); one with ``pretrained``.
+      inputs: the trained LSTMs' input set (``lstm.INPUT_SETS``): "imu", the paper's five
+        signals, or "extended", the loop's own signals too.
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
       all_pairs: fws and 4wis on the paper scene with every estimator, not only with
@@ -101,6 +103,7 @@ class ReproduceConfig:
     bo_space: str = "budget"
     pretrained: bool = False
     lstm_seeds: int = 3
+    inputs: str = "imu"
     controllers: tuple = closed_loop.CONTROLLERS
     estimators: tuple = ESTIMATORS
     all_pairs: bool = False
@@ -112,6 +115,9 @@ class ReproduceConfig:
         if self.sweep < 0 or self.data_scenarios < 1 or self.epochs < 1 or self.lstm_seeds < 1:
             raise ValueError("sweep >= 0, data_scenarios >= 1, epochs >= 1 and lstm_seeds >= 1 "
                              "required")
+        from jax4wis import lstm
+        if self.inputs not in lstm.INPUT_SETS:
+            raise ValueError(f"inputs: one of {sorted(lstm.INPUT_SETS)}, got {self.inputs!r}")
         bad = [c for c in self.controllers if c not in closed_loop.CONTROLLERS]
         bad += [e for e in self.estimators if e not in ESTIMATORS]
         if bad or "4wisd-dyc" not in self.controllers:
@@ -264,6 +270,8 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
                           controllers=("4wisd-dyc",), chunk=min(64, cfg.data_scenarios),
                           progress=progress)
     info, tuned = {}, None
+    untuned = training.TrainConfig(max_epochs=cfg.epochs, lstm=lstm.LSTMConfig(
+        input_channels=lstm.INPUT_SETS[cfg.inputs], rate_hz=loopdata.RATE_HZ))
     if cfg.bo_trials > 0:
         from jax4wis.apps import tune_lstm
 
@@ -273,7 +281,7 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
         t0 = time.perf_counter()
         # hyperparameters the space leaves out keep the untuned run's values
         s = tune_lstm.tune(data, tune_dir, cfg.bo_trials, space=cfg.bo_space, seed=cfg.seed,
-                           progress=progress, base=training.TrainConfig(max_epochs=cfg.epochs),
+                           progress=progress, base=untuned,
                            n_initial=min(BO_INITIAL, cfg.bo_trials))
         if s.get("best_trial") is None:
             raise RuntimeError("every tuning trial failed; see lstm-tune/summary.json")
@@ -296,7 +304,7 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
                           "best_val_rmse_N": s["best_value_val_rmse_N"],
                           "path": "lstm-tune (in the output folder)", "figure": FIG7}
     else:
-        base = training.TrainConfig(max_epochs=cfg.epochs)
+        base = untuned
     ests, runs = [], []
     for k in range(cfg.lstm_seeds):
         tcfg = dataclasses.replace(base, seed=cfg.seed + k)
@@ -313,7 +321,7 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
         runs.append({"path": f"{os.path.basename(run)} (in the output folder)",
                      "best_val_rmse_N": summary["best_val_rmse_N"],
                      "best_iteration": summary["best_iteration"]})
-    return ests, {"source": "tuned" if cfg.bo_trials else "trained",
+    return ests, {"source": "tuned" if cfg.bo_trials else "trained", "inputs": cfg.inputs,
                   "seeds": [cfg.seed + k for k in range(cfg.lstm_seeds)],
                   "train_config": {**base.to_json(), "seed": "seed + k"}, "runs": runs, **info}
 

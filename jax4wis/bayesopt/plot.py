@@ -15,7 +15,8 @@ def plot_trials(trials, path, title="Bayesian optimisation", ylabel="objective",
     """Write a PNG of ``trials`` (a sequence of ``Trial``) to ``path``; returns path.
 
     Blue dots: objective per iteration (1-based); line: best so far; red star: the
-    lowest value; grey crosses on the top edge: failed trials.
+    lowest value; grey crosses on the top edge: failed trials; a dashed line where the
+    quasi-random initial design ends and GP-EI proposals begin.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -42,6 +43,14 @@ def plot_trials(trials, path, title="Bayesian optimisation", ylabel="objective",
         ax.plot(it[~ok], np.ones((~ok).sum()), "x", color="grey",
                 transform=ax.get_xaxis_transform(), clip_on=False,
                 label=f"failed ({(~ok).sum()})")
+    phase = [getattr(t, "phase", None) for t in trials]
+    if "initial" in phase and "gp" in phase:   # where the GP-EI proposals begin
+        x0 = max(i for i, p in zip(it, phase) if p == "initial") + 0.5
+        ax.axvline(x0, color="grey", ls="--", lw=0.8)
+        ax.text(x0, 0.98, " GP-EI proposals", transform=ax.get_xaxis_transform(),
+                va="top", ha="left", fontsize=8, color="grey")
+        ax.text(x0, 0.98, "quasi-random ", transform=ax.get_xaxis_transform(),
+                va="top", ha="right", fontsize=8, color="grey")
     if log_y:
         ax.set_yscale("log")
     ax.set(xlabel="iteration", ylabel=ylabel, title=title)

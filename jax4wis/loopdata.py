@@ -13,7 +13,9 @@ full width, patch start 20-120 m and length 20-80 m, speed 60-100 km/h, obstacle
 40-100 m) and MPC weights Q in 1-50 and R in 1-1000 (log-uniform, between the tuned
 and the paper's; the toe term at its default), run at the default MPC configuration
 (0.05 s prediction step) with the APF planned for the nominal road, so the data includes
-both smooth and aggressive steering, and runs that lose the car. Controllers cycle over
+both smooth and aggressive steering, and runs that lose the car; ``like="study"`` runs
+the loop as ``reproduce`` does instead (the paper's weights, the planner on the true
+friction map), data drawn like the use. Controllers cycle over
 ``controllers`` chunk by chunk. Row k is the reading at the start of control step k+1,
 i.e. after step k, with the command of step k in ``inputs`` (``datagen``'s convention).
 """
@@ -87,15 +89,25 @@ def _table(scen, w, controllers):
             "q": to(w.q_y), "r": to(w.r)}
 
 
+#: how the loop that makes the data is set up (``generate``'s ``like``): "random", random
+#: MPC weights and the APF planned for the nominal road (the module docstring); "study",
+#: the loop as ``reproduce`` runs it, the paper's weights (``mpc.MPCWeights()``) and the
+#: planner on the true friction map, so the data are drawn like the use
+LIKE = ("random", "study")
+
+
 def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTROLLERS,
-             chunk=64, progress=True):
+             chunk=64, progress=True, like="random"):
     """Write a closed-loop data set into ``out_dir`` (existing and empty, or holding an
     interrupted run of the same generation, which goes on from the next shard); see the
-    module docstring. Non-finite scenarios are dropped and listed. Returns the metadata dict."""
+    module docstring. Non-finite scenarios are dropped and listed. ``like``: the loop's
+    set-up (``LIKE``). Returns the metadata dict."""
     from tqdm import tqdm
 
     if n_scenarios < 1:
         raise ValueError(f"scenarios: must be >= 1, got {n_scenarios}")
+    if like not in LIKE:
+        raise ValueError(f"like: one of {LIKE}, got {like!r}")
     bad = [c for c in controllers if c not in closed_loop.CONTROLLERS]
     if bad or not controllers:
         raise ValueError(f"controllers: from {closed_loop.CONTROLLERS}, got {controllers}")
@@ -106,7 +118,7 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
     prog = datagen.ShardProgress(out_dir, {
         "source": "closed-loop", "scenarios": int(n_scenarios), "seconds": float(seconds),
         "seed": int(seed), "controllers": list(controllers), "chunk": chunk,
-        "ranges": scenarios.LOOP_DATA.to_json()})
+        "ranges": scenarios.LOOP_DATA.to_json(), **({"like": like} if like != "random" else {})})
     specs, wspecs = sample(n_scenarios, seed)
     bar = tqdm(total=n_scenarios, initial=min(prog.chunks_done * chunk, n_scenarios),
                desc="generate (closed loop)", unit="scen", disable=not progress)
@@ -116,9 +128,11 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
         controller = controllers[ci % len(controllers)]
         idx = np.arange(c0, c0 + chunk)
         # a short last chunk is padded with runs from the start (one compiled shape)
-        scen = scenarios.batch([specs[i] for i in idx % n_scenarios])
-        w = jax.tree.map(lambda *v: jnp.asarray(v, jnp.float32), *[mpc.MPCWeights(
-            q_phi=wspecs[i]["q"], q_y=wspecs[i]["q"], r=wspecs[i]["r"])
+        scen = scenarios.batch([specs[i] for i in idx % n_scenarios],
+                               planner="oracle" if like == "study" else "nominal")
+        w = jax.tree.map(lambda *v: jnp.asarray(v, jnp.float32), *[
+            mpc.MPCWeights() if like == "study" else mpc.MPCWeights(
+                q_phi=wspecs[i]["q"], q_y=wspecs[i]["q"], r=wspecs[i]["r"])
             for i in idx % n_scenarios])
         logs = _batch_fn(controller, n_steps)(scen, w)
         logs = {k: np.asarray(v, np.float32) for k, v in logs.items()}
@@ -137,6 +151,7 @@ def generate(out_dir, n_scenarios, seconds, seed, controllers=closed_loop.CONTRO
     meta = {
         "schema_version": sensors.SCHEMA_VERSION, "source": "closed-loop",
         "controllers": list(controllers), "estimator": "oracle",
+        **({"like": like} if like != "random" else {}),
         "seed": int(seed), "seconds": float(seconds), "rate_hz": RATE_HZ,
         "plant_dt_s": closed_loop.LoopConfig().plant.dt, "samples_per_scenario": n_steps,
         "scenarios_requested": int(n_scenarios), "scenarios_written": n_written,

@@ -45,3 +45,37 @@ def test_closed_loop_data_rows_are_the_loops_readings_and_commands(tmp_path):
     loader = datagen.WindowLoader(out, window=25, batch_size=2)
     x, y = next(iter(loader))
     assert x.shape == (2, 25, 5) and y.shape == (2, 25, 8)
+
+
+def test_study_like_data_run_the_papers_weights_and_the_oracle_planner(tmp_path, monkeypatch):
+    """``like="study"``: every run with the paper's MPC weights and the APF planned on the
+    scene's true friction map, recorded in the metadata; the default keeps the random
+    weights and the nominal-road planner (and its metadata as before). The loop itself
+    is replaced by a stub here that records what it was given (the rows' contract is the
+    test above's)."""
+    seen = []
+
+    def fake(controller, n_steps):
+        def run(scen, w):
+            seen.append((scen, w))
+            b = scen.speed.shape[0]
+            return {g: np.zeros((b, n_steps, len(c)), np.float32)
+                    for g, c in sensors.GROUPS.items()}
+        return run
+
+    monkeypatch.setattr(loopdata, "_batch_fn", fake)
+    os.makedirs(tmp_path / "s")
+    os.makedirs(tmp_path / "r")
+    meta = loopdata.generate(str(tmp_path / "s"), 3, 0.2, seed=4, chunk=3, progress=False,
+                             controllers=("4wisd-dyc",), like="study")
+    scen, w = seen[-1]
+    assert meta["like"] == "study" and meta["scenarios"]["q"] == [1.0] * 3
+    np.testing.assert_array_equal(np.asarray(w.r), 1000.0)
+    np.testing.assert_array_equal(np.asarray(w.toe), mpc.MPCWeights().toe)
+    np.testing.assert_array_equal(np.asarray(scen.scene.plan_road.patch_mu),
+                                  np.asarray(scen.road.patch_mu))
+    meta = loopdata.generate(str(tmp_path / "r"), 3, 0.2, seed=4, chunk=3, progress=False,
+                             controllers=("4wisd-dyc",))
+    scen, w = seen[-1]
+    assert "like" not in meta and scen.scene.plan_road is None
+    assert np.allclose(np.asarray(w.q_y), [s["q"] for s in loopdata.sample(3, 4)[1]])

@@ -292,6 +292,11 @@ def _build_parser():
                    "(Table VI; default), or extended, also ax, ay, vx, the wheel speeds "
                    "and the last steer and torque commands (what the loop itself knows); "
                    "ignored with --pretrained")
+    r.add_argument("--training-data", choices=("random", "study"), default="random",
+                   help="the loop that makes the LSTMs' training data: random MPC weights "
+                   "(Q 1-50, R 1-1000) and the APF planned for the nominal road (default), "
+                   "or study, the loop as the study runs it (the paper's weights, the "
+                   "planner on the true friction map); ignored with --pretrained")
     r.add_argument("--sweep", type=int, default=None,
                    help="sweep scenarios per estimator (default 256; --full 1024)")
     r.add_argument("--seconds", type=_duration(), default=10.0,
@@ -500,7 +505,8 @@ def _cmd_reproduce(a):
     if a.lstm_seeds < 1:
         raise UsageError(f"--lstm-seeds must be >= 1, got {a.lstm_seeds}")
     kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed,
-          "all_pairs": a.all_pairs, "lstm_seeds": a.lstm_seeds, "inputs": a.inputs}
+          "all_pairs": a.all_pairs, "lstm_seeds": a.lstm_seeds, "inputs": a.inputs,
+          "training_data": a.training_data}
     if a.sweep is not None:
         if a.sweep < 0:
             raise UsageError(f"--sweep must be >= 0, got {a.sweep}")

@@ -86,6 +86,9 @@ class ReproduceConfig:
         and the figures show the median one (``median_index``); one with ``pretrained``.
       inputs: the trained LSTMs' input set (``lstm.INPUT_SETS``): "imu", the paper's five
         signals, or "extended", the loop's own signals too.
+      training_data: how the loop that makes the training data is set up
+        (``loopdata.LIKE``): "random" MPC weights and a nominal-road planner, or "study",
+        the loop as these runs set it up.
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
       all_pairs: fws and 4wis on the paper scene with every estimator, not only with
@@ -104,6 +107,7 @@ class ReproduceConfig:
     pretrained: bool = False
     lstm_seeds: int = 3
     inputs: str = "imu"
+    training_data: str = "random"
     controllers: tuple = closed_loop.CONTROLLERS
     estimators: tuple = ESTIMATORS
     all_pairs: bool = False
@@ -116,6 +120,9 @@ class ReproduceConfig:
             raise ValueError("sweep >= 0, data_scenarios >= 1, epochs >= 1 and lstm_seeds >= 1 "
                              "required")
         from jax4wis import lstm
+        from jax4wis import loopdata
+        if self.training_data not in loopdata.LIKE:
+            raise ValueError(f"training_data: one of {loopdata.LIKE}, got {self.training_data!r}")
         if self.inputs not in lstm.INPUT_SETS:
             raise ValueError(f"inputs: one of {sorted(lstm.INPUT_SETS)}, got {self.inputs!r}")
         bad = [c for c in self.controllers if c not in closed_loop.CONTROLLERS]
@@ -265,10 +272,11 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
     if not os.path.isfile(os.path.join(data, "metadata.json")):
         for f in os.listdir(data):
             os.remove(os.path.join(data, f))
-        log(f"closed-loop training data: {cfg.data_scenarios} runs x {cfg.data_seconds:g} s")
+        log(f"closed-loop training data: {cfg.data_scenarios} runs x {cfg.data_seconds:g} s"
+            + (", the study's loop" if cfg.training_data == "study" else ", random MPC weights"))
         loopdata.generate(data, cfg.data_scenarios, cfg.data_seconds, cfg.seed,
                           controllers=("4wisd-dyc",), chunk=min(64, cfg.data_scenarios),
-                          progress=progress)
+                          progress=progress, like=cfg.training_data)
     info, tuned = {}, None
     untuned = training.TrainConfig(max_epochs=cfg.epochs, lstm=lstm.LSTMConfig(
         input_channels=lstm.INPUT_SETS[cfg.inputs], rate_hz=loopdata.RATE_HZ))
@@ -322,6 +330,7 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
                      "best_val_rmse_N": summary["best_val_rmse_N"],
                      "best_iteration": summary["best_iteration"]})
     return ests, {"source": "tuned" if cfg.bo_trials else "trained", "inputs": cfg.inputs,
+                  "training_data": cfg.training_data,
                   "seeds": [cfg.seed + k for k in range(cfg.lstm_seeds)],
                   "train_config": {**base.to_json(), "seed": "seed + k"}, "runs": runs, **info}
 

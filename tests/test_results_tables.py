@@ -115,3 +115,20 @@ def test_from_run_copies_results_report_and_figures(tmp_path):
         ["fig12_paths.png"]
     with pytest.raises(SystemExit, match="no results.json"):
         tables.take_run(str(tmp_path), str(root))
+
+
+def test_compare_gives_each_runs_medians_over_its_seeds():
+    """``tables --compare``: one row per run, the over-seeds medians and ranges of the
+    results file, the worst wheel's median RMSE, the Table III count per network."""
+    from jax4wis.apps import tables
+
+    row = _table_rows("\n".join(tables.compare_lstms([("docs", RES)])))["docs"]
+    ps = RES["lstm_seeds"]["over_seeds"]["paper_scene"]
+    d = ps["max_departure_m"]
+    assert row[1] == _INFO.get("inputs", "imu")
+    assert row[3] == f"{d['median']:.2f} [{d['min']:.2f}-{d['max']:.2f}]"
+    assert row[5] == f"{max(v['median'] for v in ps['rmse_fy_N'].values()):.0f}"
+    n = len(RES["lstm_seeds"]["per_seed"])
+    assert re.fullmatch(rf"\d of {n}", row[9])
+    with pytest.raises(ValueError, match="no LSTM seeds"):
+        tables.compare_lstms([("x", {**RES, "lstm_seeds": None})])

@@ -390,6 +390,43 @@ def take_run(run_dir, root="."):
         f.write(text)
 
 
+def _mr(st, fmt):
+    """"median [min-max]" of an ``over_seeds`` entry."""
+    return f"{st['median']:{fmt}} [{st['min']:{fmt}}-{st['max']:{fmt}}]"
+
+
+def compare_lstms(named) -> list[str]:
+    """A markdown table setting the LSTMs of several reproduce results side by side
+    (``named``: [(label, results dict)]), medians and ranges over their seeds: what the
+    README's and reproduce.md's blocks give for one run."""
+    head = ("| run | LSTM inputs | training data | paper scene: max departure [m] | "
+            "max side-slip error [deg] | Fy RMSE, worst wheel [N] | Fx RMSE, worst wheel "
+            "[N] | case 1: max departure [m] | sweep, feasible, case 1: left road | "
+            "Table III claim holds |")
+    lines = [head, "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+    for label, res in named:
+        info, sd = res.get("lstm") or {}, res.get("lstm_seeds") or {}
+        over = sd.get("over_seeds")
+        if not over:
+            raise ValueError(f"{label}: no LSTM seeds in these results (--pretrained?)")
+        ps, nc, sw = over["paper_scene"], over["noise_cases"], over.get("sweep_feasible")
+        worst = lambda k: max(v["median"] for v in ps[k].values())  # noqa: E731
+        from jax4wis.apps import report as rp
+
+        me, per = res["paper_scene"].get("4wisd-dyc/ekf"), sd["per_seed"]
+        holds = [bool(rp.clean(p["paper_scene"]) and rp.clean(me)
+                      and rp._wins(p["paper_scene"], me) >= 5) for p in per] if me else []
+        t3 = f"{sum(holds)} of {len(per)}" if me else ""
+        left = f"{100 * sw['left_road_rate']['median']:.1f} %" if sw else ""
+        lines.append(f"| {label} | {info.get('inputs', 'imu')} | "
+                     f"{info.get('training_data', 'random')} | "
+                     f"{_mr(ps['max_departure_m'], '.2f')} | "
+                     f"{_mr(ps['max_beta_error_deg'], '.2f')} | {worst('rmse_fy_N'):.0f} | "
+                     f"{worst('rmse_fx_N'):.0f} | {_mr(nc['case1']['max_departure_m'], '.2f')} | "
+                     f"{left} | {t3} |")
+    return lines
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--results", default=RESULTS, help=f"results file (default {RESULTS})")
@@ -398,7 +435,18 @@ def main(argv=None):
     ap.add_argument("--from-run", metavar="DIR", default=None,
                     help="a reproduce output folder: its results, report and figures go to "
                     "docs first")
+    ap.add_argument("--compare", nargs="+", metavar="LABEL=DIR", default=None,
+                    help="print a table of the LSTMs of these reproduce output folders "
+                    "(medians and ranges over seeds) and exit")
     a = ap.parse_args(argv)
+    if a.compare:
+        named = []
+        for item in a.compare:
+            label, _, d = item.rpartition("=")
+            with open(os.path.join(d, "results.json")) as f:
+                named.append((label or d, json.load(f)))
+        print("\n".join(compare_lstms(named)))
+        return 0
     if a.from_run:
         take_run(a.from_run, a.root)
     with open(os.path.join(a.root, a.results)) as f:

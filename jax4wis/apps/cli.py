@@ -292,11 +292,12 @@ def _build_parser():
                    "(Table VI; default), or extended, also ax, ay, vx, the wheel speeds "
                    "and the last steer and torque commands (what the loop itself knows); "
                    "ignored with --pretrained")
-    r.add_argument("--training-data", choices=("random", "study"), default="random",
-                   help="the loop that makes the LSTMs' training data: random MPC weights "
-                   "(Q 1-50, R 1-1000) and the APF planned for the nominal road (default), "
-                   "or study, the loop as the study runs it (the paper's weights, the "
-                   "planner on the true friction map); ignored with --pretrained")
+    r.add_argument("--training-data", choices=("study", "random"), default="study",
+                   help="the loop that makes the LSTMs' training data: study, the loop as "
+                   "the study runs it (the paper's weights, the planner on the true "
+                   "friction map; default, data drawn like the use, as the paper's were), "
+                   "or random MPC weights (Q 1-50, R 1-1000) with the APF planned for the "
+                   "nominal road; ignored with --pretrained")
     r.add_argument("--sweep", type=int, default=None,
                    help="sweep scenarios per estimator (default 256; --full 1024)")
     r.add_argument("--seconds", type=_duration(), default=10.0,

@@ -2,8 +2,10 @@
 
 Steps (each a batched, compiled run):
 
-1. the LSTM: the shipped weights (``pretrained``), or closed-loop training data
-   (``loopdata``) and ``training.train`` on it;
+1. the LSTM: the shipped weights (``pretrained``), or closed-loop training data from the
+   loop as these runs set it up (``loopdata``, ``training_data``), a GP-EI tuning of the
+   eight hyperparameters over shortened trainings (``bo_trials``) and ``lstm_seeds``
+   trainings (``training.train``) with the configuration found;
 2. the paper's scene (docs/design.md section 7: 80 km/h, 10 s, mu 0.85 -> 0.2 -> 0.85, obstacle
    avoided by the APF) for 4wisd-dyc with every estimator, and for fws and 4wis with
    oracle forces (``all_pairs``: with every estimator);
@@ -87,8 +89,10 @@ class ReproduceConfig:
       inputs: the trained LSTMs' input set (``lstm.INPUT_SETS``): "imu", the paper's five
         signals, or "extended", the loop's own signals too.
       training_data: how the loop that makes the training data is set up
-        (``loopdata.LIKE``): "random" MPC weights and a nominal-road planner, or "study",
-        the loop as these runs set it up.
+        (``loopdata.LIKE``): "study" (the default), the loop as these runs set it up,
+        data drawn like the use as the paper's were; or "random" MPC weights and a
+        nominal-road planner (more varied driving, worse estimates in this loop:
+        docs/estimators.md).
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
       all_pairs: fws and 4wis on the paper scene with every estimator, not only with
@@ -107,7 +111,7 @@ class ReproduceConfig:
     pretrained: bool = False
     lstm_seeds: int = 3
     inputs: str = "imu"
-    training_data: str = "random"
+    training_data: str = "study"
     controllers: tuple = closed_loop.CONTROLLERS
     estimators: tuple = ESTIMATORS
     all_pairs: bool = False

@@ -127,6 +127,9 @@ class ReproduceConfig:
         from jax4wis import loopdata
         if self.training_data not in loopdata.LIKE:
             raise ValueError(f"training_data: one of {loopdata.LIKE}, got {self.training_data!r}")
+        from jax4wis.apps import tune_lstm
+        if self.bo_space not in tune_lstm.SPACES:
+            raise ValueError(f"bo_space: one of {sorted(tune_lstm.SPACES)}, got {self.bo_space!r}")
         if self.inputs not in lstm.INPUT_SETS:
             raise ValueError(f"inputs: one of {sorted(lstm.INPUT_SETS)}, got {self.inputs!r}")
         bad = [c for c in self.controllers if c not in closed_loop.CONTROLLERS]
@@ -264,8 +267,9 @@ FIG7 = "fig07_lstm_tuning.png"
 def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
     """The LSTM stage: [estimators], info. Data, then (``bo_trials`` > 0) GP-EI over the
     eight hyperparameters, then ``lstm_seeds`` trainings with the configuration found
-    (the best trial is seed ``seed``'s training with it, so it is reused) or, without
-    tuning, with ``TrainConfig``'s defaults and ``epochs``."""
+    (at ``epochs``, ``tune_lstm.scaled_to``; in the "paper" space the trials are full
+    trainings and the best one, seed ``seed``'s, is reused) or, without tuning, with
+    ``TrainConfig``'s defaults and ``epochs``."""
     from jax4wis import loopdata, lstm, training
 
     if cfg.pretrained:

@@ -28,20 +28,26 @@ from jax4wis import bayesopt as bo
 from jax4wis import datagen, rundir, training
 
 
+def _table_ii(epochs, drop_period, batch, seq) -> bo.Space:
+    """Table II's eight hyperparameters with the given (lo, hi) ranges of the four that
+    set a training's length and shapes; the other four at Table II's ranges."""
+    return bo.Space((
+        bo.Integer("max_epochs", *epochs),
+        bo.Integer("validation_frequency", 3, 10),
+        bo.Real("gradient_threshold", 0.5, 1.5),
+        bo.Real("initial_learning_rate", 0.001, 0.01, log=True),
+        bo.Integer("drop_period", *drop_period),
+        bo.Real("drop_factor", 0.2, 0.4),
+        bo.Integer("mini_batch_size", *batch),
+        bo.Integer("sequence_length", *seq),
+    ))
+
+
 def quick_space() -> bo.Space:
     """CPU-sized ranges for the same eight hyperparameters (epochs and drop period in
     epochs, validation frequency in iterations, sequence length in samples at the data's
     rate)."""
-    return bo.Space((
-        bo.Integer("max_epochs", 2, 8),
-        bo.Integer("validation_frequency", 3, 10),
-        bo.Real("gradient_threshold", 0.5, 1.5),
-        bo.Real("initial_learning_rate", 0.001, 0.01, log=True),
-        bo.Integer("drop_period", 1, 4),
-        bo.Real("drop_factor", 0.2, 0.4),
-        bo.Integer("mini_batch_size", 8, 32),
-        bo.Integer("sequence_length", 100, 300),
-    ))
+    return _table_ii((2, 8), (1, 4), (8, 32), (100, 300))
 
 
 def budget_space() -> bo.Space:
@@ -50,16 +56,7 @@ def budget_space() -> bo.Space:
     sequences from the default up, which make few iterations per epoch). The trials rank
     the other six hyperparameters at that length; reproduce then trains its seeds with
     them at its own number of epochs (``scaled_to``)."""
-    return bo.Space((
-        bo.Integer("max_epochs", 2, 4),
-        bo.Integer("validation_frequency", 3, 10),
-        bo.Real("gradient_threshold", 0.5, 1.5),
-        bo.Real("initial_learning_rate", 0.001, 0.01, log=True),
-        bo.Integer("drop_period", 1, 2),
-        bo.Real("drop_factor", 0.2, 0.4),
-        bo.Integer("mini_batch_size", 16, 48),
-        bo.Integer("sequence_length", 100, 400),
-    ))
+    return _table_ii((2, 4), (1, 2), (16, 48), (100, 400))
 
 
 def scaled_to(cfg: training.TrainConfig, epochs: int) -> training.TrainConfig:
@@ -78,16 +75,7 @@ def paper_lstm_space() -> bo.Space:
     [-], mini_batch_size [sequences], sequence_length [samples at the paper's 1 kHz;
     ``train_config`` converts it to the data's rate, the same duration].
     """
-    return bo.Space((
-        bo.Integer("max_epochs", 500, 700),
-        bo.Integer("validation_frequency", 3, 10),
-        bo.Real("gradient_threshold", 0.5, 1.5),
-        bo.Real("initial_learning_rate", 0.001, 0.01, log=True),
-        bo.Integer("drop_period", 100, 200),
-        bo.Real("drop_factor", 0.2, 0.4),
-        bo.Integer("mini_batch_size", 32, 128),
-        bo.Integer("sequence_length", 5000, 10000),
-    ))
+    return _table_ii((500, 700), (100, 200), (32, 128), (5000, 10000))
 
 
 SPACES = {"quick": quick_space, "budget": budget_space, "paper": paper_lstm_space}

@@ -260,7 +260,9 @@ def _build_parser():
 
     r = sub.add_parser("reproduce", help="the paper's study end to end (the main job)",
                        description="The paper's study end to end: closed-loop training data "
-                       "and LSTM training (or --pretrained), the paper scene for 4wisd-dyc with the "
+                       "from the study's own loop, GP-EI tuning of the LSTM's hyperparameters "
+                       "and three LSTM trainings with the configuration found (or "
+                       "--pretrained), the paper scene for 4wisd-dyc with the "
                        "estimators none, ekf, ekf-mf (the EKF with a Magic Formula tire), lstm "
                        "and oracle and for fws and 4wis with oracle forces (--all-pairs: with "
                        "every estimator), the sensor-noise cases 1 and 2 for the EKFs and the "
@@ -269,7 +271,7 @@ def _build_parser():
                        "each scene labelled feasible or not without a controller, all in batched "
                        "compiled runs sharded across the JAX devices. Writes results.json (every "
                        "number, units in key names; same seed, same file), timings.json, "
-                       "trajectories.npz, figures like the paper's Figs. 8-17 and report.md, "
+                       "trajectories.npz, figures like the paper's Figs. 7-17 and report.md, "
                        "which sets our numbers beside the paper's.")
     r.add_argument("--full", action="store_true",
                    help="paper scale: 1024 closed-loop training runs, 100 GP-EI trials over "

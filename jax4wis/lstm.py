@@ -66,8 +66,7 @@ _STD_FLOOR = 1e-6  # [SI] a channel whose std is below this carries no informati
 #: (vy, which no sensor reads, left out)
 INPUT_SETS = {
     "imu": sensors.IMU_CHANNELS,
-    "extended": sensors.IMU_CHANNELS + ("ax", "ay", "vx")
-    + tuple(f"omega_{w}" for w in ("FL", "FR", "RL", "RR")) + sensors.GROUPS["inputs"],
+    "extended": tuple(c for c in sensors.CHANNELS if c != "vy") + sensors.GROUPS["inputs"],
 }
 
 

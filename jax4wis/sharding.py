@@ -38,13 +38,17 @@ def batch_sharding():
     jitted function's ``out_shardings``; None on one device (the compiler's choice)."""
     if len(jax.devices()) == 1:
         return None
-    return jax.sharding.NamedSharding(_mesh(), jax.sharding.PartitionSpec("batch"))
+    return _named(jax.sharding.PartitionSpec("batch"))
+
+
+def _named(spec):
+    return jax.sharding.NamedSharding(_mesh(), spec)
 
 
 def _place(tree, spec):
     """Every leaf as a global array over all devices with ``spec``, each process filling
     only its own devices' shards from its host copy."""
-    sharding = jax.sharding.NamedSharding(_mesh(), spec)
+    sharding = _named(spec)
 
     def place(v):
         v = np.asarray(v)

@@ -59,6 +59,13 @@ def _wins(ml, me):
     return sum(ml[k][w] < me[k][w] for k in ("rmse_fx_N", "rmse_fy_N") for w in WHEELS)
 
 
+def table_iii_holds(ml, me):
+    """Whether the LSTM's RMSE is below the EKF's in a majority (5 or more) of the 8
+    channels: True, False, or None (cannot be tested: a run failed or stopped early, and
+    RMSEs over different windows are not compared)."""
+    return _wins(ml, me) >= 5 if clean(ml) and clean(me) else None
+
+
 def tracking_verdict(ml, me) -> str:
     """'holds', 'does not hold' or 'cannot be tested' (``tracking_claim``); a non-finite
     run (None) counts as failed."""
@@ -77,10 +84,8 @@ def table_iii_claim(ps, P, seconds) -> list[str]:
         return []
     wins = _wins(ml, me)
     fy_l, fy_e = _mean(ml["rmse_fy_N"]), _mean(me["rmse_fy_N"])
-    # holds on a majority (5 or more) of the 8 channels; RMSEs over different windows
-    # (a run stopped early) are not compared
-    verdict = (("holds" if wins >= 5 else "does not hold") if clean(ml) and clean(me)
-               else "cannot be tested")
+    verdict = {True: "holds", False: "does not hold", None: "cannot be tested"}[
+        table_iii_holds(ml, me)]
     pl, pe = (_mean(dict(enumerate(P["table_iii_rmse_N"][e]["fy"]))) for e in ("lstm", "ekf"))
     out = [f"The paper's claim that the LSTM estimates the tire forces better than the EKF "
            f"(Table III: lower RMSE in 6 of 8 channels; we ask 5 of 8) {verdict}"
@@ -159,8 +164,7 @@ def seed_claims(res) -> list[str]:
     per = sd["per_seed"]
     n = len(per)
     # per network: True (holds), False (does not), None (cannot be tested: a run failed)
-    t3 = [_wins(p["paper_scene"], me) >= 5 if clean(p["paper_scene"]) and clean(me) else None
-          for p in per]
+    t3 = [table_iii_holds(p["paper_scene"], me) for p in per]
     tr = [{"holds": True, "does not hold": False}.get(tracking_verdict(p["paper_scene"], me))
           for p in per]
     out = [f"Over the {n} trained LSTMs (training seeds {res['lstm'].get('seeds')}): the "

@@ -312,7 +312,7 @@ def claims_sentence(res) -> str:
     ne = res["noise_cases"].get("ekf", {}).get("case2", {}).get("relative_error_fy")
     e2 = res["noise_cases"].get("ekf", {}).get("case2", {})
     # counted as holding only where the runs compared stayed on the road (report.py)
-    t3 = sum(rp.clean(m) and rp.clean(me) and rp._wins(m, me) >= 5 for m, _ in per)
+    t3 = sum(rp.table_iii_holds(m, me) is True for m, _ in per)
     tr = sum(rp.tracking_verdict(m, me) == "holds" for m, _ in per)
     nz = sum(bool(ne) and "relative_error_fy" in nc.get("case2", {})
              and rp.clean(nc["case2"].get("metrics")) and rp.clean(e2.get("metrics"))
@@ -403,6 +403,8 @@ def compare_lstms(named) -> list[str]:
             "max side-slip error [deg] | Fy RMSE, worst wheel [N] | Fx RMSE, worst wheel "
             "[N] | case 1: max departure [m] | sweep, feasible, case 1: left road | "
             "Table III claim holds |")
+    from jax4wis.apps import report as rp
+
     lines = [head, "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
     for label, res in named:
         info, sd = res.get("lstm") or {}, res.get("lstm_seeds") or {}
@@ -411,12 +413,9 @@ def compare_lstms(named) -> list[str]:
             raise ValueError(f"{label}: no LSTM seeds in these results (--pretrained?)")
         ps, nc, sw = over["paper_scene"], over["noise_cases"], over.get("sweep_feasible")
         worst = lambda k: max(v["median"] for v in ps[k].values())  # noqa: E731
-        from jax4wis.apps import report as rp
-
         me, per = res["paper_scene"].get("4wisd-dyc/ekf"), sd["per_seed"]
-        holds = [bool(rp.clean(p["paper_scene"]) and rp.clean(me)
-                      and rp._wins(p["paper_scene"], me) >= 5) for p in per] if me else []
-        t3 = f"{sum(holds)} of {len(per)}" if me else ""
+        t3 = (f"{sum(rp.table_iii_holds(p['paper_scene'], me) is True for p in per)} of "
+              f"{len(per)}" if me else "")
         left = f"{100 * sw['left_road_rate']['median']:.1f} %" if sw else ""
         lines.append(f"| {label} | {info.get('inputs', 'imu')} | "
                      f"{info.get('training_data', 'random')} | "

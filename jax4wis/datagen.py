@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import manoeuvres, rollout, rundir, sensors, units, vehicle
+from jax4wis import hostcpu, manoeuvres, rollout, rundir, sensors, units, vehicle
 from jax4wis.params import PlantConfig, RoadParams, VehicleParams
 
 N_PATCHES = 2
@@ -131,7 +131,7 @@ def make_batch_fn(params: VehicleParams, n_steps: int, cfg: PlantConfig):
         return _BATCH_FNS[key]
     seconds = n_steps * cfg.control_dt
 
-    @jax.jit
+    @hostcpu.jit
     def batch(keys):
         scen = jax.vmap(lambda k: sample_case(params, k, seconds))(keys)
         logs = jax.vmap(lambda sc: run_case(params, sc, n_steps, cfg))(scen)

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import datagen, ekf, sensors
+from jax4wis import datagen, ekf, hostcpu, sensors
 from jax4wis.params import WHEELS, VehicleParams
 
 
@@ -24,7 +24,7 @@ def _batched_ekf(cfg: ekf.EKFConfig, dt: float, noise_case: int):
                 m = sensors.add_noise(key, m, sensors.noise_spec("ekf", noise_case))
             xs = ekf.run(params, cfg, ekf.measurement_vector(m), us, dt)[1]
             return xs[:, 7:15]
-        _RUNS[k] = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+        _RUNS[k] = hostcpu.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
     return _RUNS[k]
 
 

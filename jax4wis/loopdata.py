@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import closed_loop, datagen, dyc, mpc, scenarios, sensors, vehicle
+from jax4wis import closed_loop, datagen, dyc, hostcpu, mpc, scenarios, sensors, vehicle
 from jax4wis.params import VehicleParams
 
 RATE_HZ = 100.0  # the loop's control rate
@@ -77,7 +77,7 @@ def _batch_fn(controller, n_steps):
         _, rows = jax.lax.scan(body, closed_loop.init(params, scen, cfg), None,
                                length=n_steps)
         return rows
-    _FNS[key] = jax.jit(jax.vmap(one))
+    _FNS[key] = hostcpu.jit(jax.vmap(one))
     return _FNS[key]
 
 

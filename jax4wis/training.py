@@ -41,7 +41,6 @@ A run folder ``out_dir`` holds::
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -54,7 +53,7 @@ import numpy as np
 import optax
 from flax import serialization
 
-from jax4wis import datagen, lstm, rundir, sensors
+from jax4wis import datagen, hostcpu, lstm, rundir, sensors
 from jax4wis.params import WHEELS
 
 _PAPER_RATE_HZ = 1000.0  # the paper's data: 1 kHz (Section II-C)
@@ -160,7 +159,7 @@ def _tx(threshold):
     return optax.chain(optax.clip_by_global_norm(threshold), optax.scale_by_adam())
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
+@hostcpu.jit(static_argnames=("config",))
 def _train_step(params, opt_state, norm, x, y, lr, threshold, config):
     """One Adam update on a raw batch x (B, W, n_in), y (B, W, n_out) -> (params, state, loss)."""
     xn = (x - norm.x_mean) / norm.x_std
@@ -176,7 +175,7 @@ def _train_step(params, opt_state, norm, x, y, lr, threshold, config):
     return params, opt_state, loss
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
+@hostcpu.jit(static_argnames=("config",))
 def _predict(params, norm, xs, config):
     est = lstm.Estimator(params=params, norm=norm, config=config)
     return lstm.predict(est, xs, custom_vjp=False)

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import closed_loop, dyc, feasibility, lstm, metrics, mpc, scenarios
+from jax4wis import closed_loop, dyc, feasibility, hostcpu, lstm, metrics, mpc, scenarios
 from jax4wis.params import VehicleParams
 
 #: name -> (estimator, side-slip, DYC friction mode, planner, noise case)
@@ -133,7 +133,7 @@ def main(argv=None):
                                                   s.speed.dtype))
                  for i, s in enumerate(scens)]
         n = int(round(a.seconds / cfg.plant.control_dt))
-        sim = jax.jit(jax.vmap(lambda sc: closed_loop.simulate(
+        sim = hostcpu.jit(jax.vmap(lambda sc: closed_loop.simulate(
             params, mpc.MPCWeights(), sc, n, cfg,
             est if cfg.estimator == "lstm" else None)[1]))
         t1 = time.perf_counter()

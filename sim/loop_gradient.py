@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import apf, closed_loop, controller_tuning, mpc, qp, scenarios
+from jax4wis import apf, closed_loop, controller_tuning, hostcpu, mpc, qp, scenarios
 from jax4wis.params import VehicleParams
 
 NAMES = ("q_phi", "q_y", "r")
@@ -80,7 +80,7 @@ def main(argv=None):
         J = objective(VehicleParams(), scen, n_steps, cfg)
         w0 = jnp.asarray(a.weights, jnp.float64)
 
-        value_and_grad = jax.jit(jax.value_and_grad(J, has_aux=True))
+        value_and_grad = hostcpu.jit(jax.value_and_grad(J, has_aux=True))
         t0 = time.perf_counter()
         (j0, fails), grad = value_and_grad(w0)
         t_grad = time.perf_counter() - t0   # compile + run

@@ -27,7 +27,7 @@ import time
 import jax
 import numpy as np
 
-from jax4wis import closed_loop, metrics, mpc, scenarios, units
+from jax4wis import closed_loop, hostcpu, metrics, mpc, scenarios, units
 from jax4wis.apps import plots
 from jax4wis.dyc import DYCConfig
 from jax4wis.params import VehicleParams
@@ -81,8 +81,8 @@ def main(argv=None):
     rows, paths, t0 = [], {}, time.perf_counter()
     for dt_pred in sorted({v[0] for v in SETTINGS.values()}):
         cfg = dataclasses.replace(base, mpc=dataclasses.replace(base.mpc, dt_pred=dt_pred))
-        sim = jax.jit(jax.vmap(lambda w, sc: closed_loop.simulate(params, w, sc, n, cfg)[1],
-                               in_axes=(None, 0)))
+        sim = hostcpu.jit(jax.vmap(lambda w, sc: closed_loop.simulate(params, w, sc, n, cfg)[1],
+                                   in_axes=(None, 0)))
         for name, (dp, w) in SETTINGS.items():
             if dp != dt_pred:
                 continue

@@ -20,7 +20,13 @@ _CACHE = os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR",
     str(pathlib.Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation-cache"))
 
-# (imports after the cache folder is in the environment)
+# The suite's own jitted helpers compile at LLVM -O1, as the library's large programs do
+# on the CPU (``jax4wis.hostcpu.jit``): most of the suite's time is compiling
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=1").strip()
+
+# (imports after the cache folder and the flags are in the environment)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402

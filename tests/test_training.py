@@ -258,12 +258,37 @@ def test_training_data_parallel_over_host_devices_equals_one_device(data, full_r
 def test_host_cpu_request_keeps_a_set_count_and_a_started_jax(monkeypatch):
     from jax4wis import hostcpu
 
+    # JAX started first: XLA reads its flags once, before "--foo" is set (run alone, this
+    # test would otherwise start XLA with an unknown flag, which aborts the process)
+    jax.numpy.zeros(1).block_until_ready()
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
     assert hostcpu.request(2) == 3
     monkeypatch.setenv("XLA_FLAGS", "--foo")
-    jax.numpy.zeros(1).block_until_ready()  # JAX has started: XLA read its flags already
     assert hostcpu.request(2) is None and os.environ["XLA_FLAGS"] == "--foo"
 
+
+def test_host_cpu_jit_compiles_at_first_use_with_its_options_and_jits_alike():
+    """``hostcpu.jit`` leaves JAX unstarted until first used (the library's modules define
+    their compiled steps at import, before a CLI's ``request``), then compiles with the
+    CPU options and gives what ``jax.jit`` gives, as a decorator with keywords too."""
+    import subprocess
+    import sys
+
+    from jax4wis import hostcpu
+
+    code = ("import jax4wis.training, jax4wis.bayesopt.propose, jax4wis.apps.reproduce;"
+            "from jax4wis import hostcpu; print(hostcpu._jax_started())")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0 and p.stdout.strip() == "False", p.stderr[-2000:]
+    assert hostcpu.compiler_options() == hostcpu.CPU_COMPILER_OPTIONS   # tests run on the CPU
+
+    @hostcpu.jit(static_argnames=("k",))
+    def f(x, k):
+        return jax.numpy.sin(x) ** k + jax.numpy.cumsum(x)
+
+    x = jax.numpy.linspace(0.0, 3.0, 7)
+    np.testing.assert_array_equal(f(x, k=3), jax.jit(f.__wrapped__, static_argnames="k")(x, k=3))
+    assert "sine" in f.lower(x, k=2).as_text() and f.__name__ == "f"
 
 def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
         data, tmp_path, monkeypatch):

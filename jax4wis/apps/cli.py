@@ -662,7 +662,7 @@ def _cmd_simulate(a):
     import jax.numpy as jnp
     import numpy as np
 
-    from jax4wis import closed_loop, metrics, scenarios
+    from jax4wis import closed_loop, hostcpu, metrics, scenarios
     from jax4wis.apps import plots
     from jax4wis.params import VehicleParams
 
@@ -694,7 +694,7 @@ def _cmd_simulate(a):
     planner = "oracle" if a.mu_mode == "oracle" else "nominal"
     scen = scenarios.batch(specs, noise_gain=1.0, dtype=jnp.float32, planner=planner)
     with rundir.atomic_folder(a.out, a.overwrite, inputs, command="simulate") as tmp:
-        run = jax.jit(jax.vmap(
+        run = hostcpu.jit(jax.vmap(
             lambda sc: closed_loop.simulate(params, weights, sc, n, cfg, lstm_est)[1]))
         t0 = time.perf_counter()
         logs = jax.block_until_ready(run(scen))

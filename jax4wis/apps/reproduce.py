@@ -48,7 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax4wis import closed_loop, dyc, feasibility, metrics, mpc, scenarios, sharding, units
+from jax4wis import (closed_loop, dyc, feasibility, hostcpu, metrics, mpc, scenarios, sharding,
+                     units)
 from jax4wis.apps.report import clean, report
 from jax4wis.params import WHEELS, VehicleParams
 
@@ -209,9 +210,9 @@ def runner(controller, estimator, n_steps, noisy):
         # left to the compiler, ``start``'s carry came out placed unlike ``advance``'s, and
         # the second piece compiled the whole loop again (30 s per stage on 2 CPU cores)
         out = sharding.batch_sharding()
-        start = jax.jit(jax.vmap(lambda sc, est: closed_loop.init(params, sc, cfg, est),
+        start = hostcpu.jit(jax.vmap(lambda sc, est: closed_loop.init(params, sc, cfg, est),
                                  in_axes=(0, None)), out_shardings=out)
-        advance = jax.jit(jax.vmap(lambda sc, c, est: closed_loop.run(
+        advance = hostcpu.jit(jax.vmap(lambda sc, c, est: closed_loop.run(
             params, WEIGHTS, sc, c, chunk, cfg, est), in_axes=(0, 0, None)),
             out_shardings=out)
         _RUNNERS[key] = (start, advance, chunk)

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jax4wis import bayesopt as bo
-from jax4wis import rundir, scenarios
+from jax4wis import hostcpu, rundir, scenarios
 from jax4wis.apps import plots
 from jax4wis.controller_tuning import (PARAM_NAMES, ControllerParams, Setup, log_bounds,
                                        loop_config, make_objective, scenario_specs)
@@ -51,9 +51,9 @@ class Problem:
         t0 = time.perf_counter()
         theta = jnp.asarray(np.log(self.x0), jnp.result_type(float))
         if kind == "fwd":
-            f = jax.jit(self.objective)
+            f = hostcpu.jit(self.objective)
         else:
-            f = jax.jit(jax.value_and_grad(self.objective, has_aux=True))
+            f = hostcpu.jit(jax.value_and_grad(self.objective, has_aux=True))
         c = f.lower(theta, self.scens["train"]).compile()
         self.compile_s[kind] = time.perf_counter() - t0
         return c

@@ -24,7 +24,6 @@ Everything is float64: call inside ``jax.enable_x64(True)``.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -32,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jax4wis import hostcpu
 from jax4wis.bayesopt import acquisition, gp, ladder
 from jax4wis.bayesopt.space import Space
 
@@ -244,7 +244,7 @@ def start_indices(key, log_ei, k: int, method: str = "roulette"):
     return jnp.concatenate([i_max[None], jax.lax.top_k(logits, k - 1)[1]])
 
 
-@functools.partial(jax.jit, static_argnames=("space", "cfg"))
+@hostcpu.jit(static_argnames=("space", "cfg"))
 def propose(seed_and_index, data: gp.GPData, candidates, warm, space: Space,
             cfg: BOConfig):
     """Next point to evaluate.

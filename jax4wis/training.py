@@ -86,6 +86,10 @@ class TrainConfig:
       lstm: network size, channels and sample rate.
       seed: weight initialisation, validation split and shuffling.
       val_fraction: share of scenarios held out for validation, in (0, 1).
+      input_noise_case: 0 (none, the paper's training), 1 or 2: Table VI's white noise
+        added to every training window's inputs (``input_noise_std``), drawn afresh each
+        iteration (keyed by ``seed`` and the iteration: a resumed run draws the same), so
+        the network learns to read noisy sensors; validation stays noise-free.
     """
     max_epochs: int = 30
     validation_frequency: int = 10
@@ -98,6 +102,7 @@ class TrainConfig:
     lstm: lstm.LSTMConfig = lstm.LSTMConfig()
     seed: int = 0
     val_fraction: float = 0.2
+    input_noise_case: int = 0
 
     def __post_init__(self):
         for name in ("max_epochs", "validation_frequency", "drop_period", "mini_batch_size",
@@ -119,6 +124,8 @@ class TrainConfig:
         object.__setattr__(self, "drop_factor", float(self.drop_factor))
         if not (isinstance(self.val_fraction, (int, float)) and 0 < self.val_fraction < 1):
             raise ValueError(f"val_fraction: must be in (0, 1), got {self.val_fraction!r}")
+        if self.input_noise_case not in (0, 1, 2) or isinstance(self.input_noise_case, bool):
+            raise ValueError(f"input_noise_case: 0, 1 or 2, got {self.input_noise_case!r}")
         if not isinstance(self.lstm, lstm.LSTMConfig):
             raise ValueError(f"lstm: want an LSTMConfig, got {type(self.lstm).__name__}")
 
@@ -143,6 +150,8 @@ class TrainConfig:
     def to_json(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["lstm"] = self.lstm.to_json()
+        if not d["input_noise_case"]:   # unset: the same record as before the option
+            del d["input_noise_case"]
         return d
 
     @classmethod
@@ -479,6 +488,9 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
     rundir.rewrite_jsonl(metrics_path, rows)  # drop lines logged after the checkpoint
 
     threshold = jnp.float32(cfg.gradient_threshold)
+    noise_std = (jnp.asarray(input_noise_std(net, cfg.input_noise_case), jnp.float32)
+                 if cfg.input_noise_case else None)
+    noise_key = jax.random.fold_in(key, 1)
     t_start = time.perf_counter()
     t_before = pos["train_seconds"]
     elapsed = lambda: t_before + time.perf_counter() - t_start  # noqa: E731
@@ -528,6 +540,10 @@ def train(data_dir, out_dir, cfg: TrainConfig, resume=True, progress=True, max_s
                 next(batches)
             for b in range(skip, per_epoch):
                 x, y = next(batches)
+                if noise_std is not None:   # this iteration's draw, the same on resume
+                    keys = jax.random.split(jax.random.fold_in(noise_key, pos["iteration"]),
+                                            len(x))
+                    x = _add_noise(jnp.asarray(x), keys, noise_std)
                 new = _train_step(params, opt_state, norm, place(x), place(y), lr, threshold,
                                   net)
                 loss = float(new[2])

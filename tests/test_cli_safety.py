@@ -124,6 +124,8 @@ def test_evaluate_and_tune_outs_that_cannot_be_created(data, tmp_path):
     (["simulate", "--speed-kmh", "1e6"], "speed must be in (0, 250] km/h"),
     (["generate", "--scenarios", "100000000", "--seconds", "10"], "of disk"),
     (["simulate", "--scenarios", "100000000"], "of memory"),
+    (["reproduce", "--epochs", "0"], "--epochs must be >= 1"),
+    (["reproduce", "--full", "--epochs", "40"], "--epochs: not with --full"),
 ])
 def test_ranges_and_size_guards(tmp_path, argv, needle):
     out = tmp_path / "out"

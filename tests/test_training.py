@@ -104,6 +104,34 @@ def test_max_seconds_stops_resumably(data, full_run, tmp_path):
     assert _state_bytes(out) == _state_bytes(out_full)
 
 
+def test_noisy_training_draws_each_iteration_afresh_and_resumes_alike(data, full_run,
+                                                                     tmp_path):
+    """Table VI noise on the training inputs: it reaches the updates (another loss
+    history than the clean run's, validation still clean), and a killed run resumed
+    draws the same noise as an uninterrupted one (bit-identical weights); the setting is
+    recorded only where set, so clean runs keep their old identity."""
+    noisy = dataclasses.replace(CFG, input_noise_case=1)
+    assert "input_noise_case" not in CFG.to_json() and noisy.to_json()["input_noise_case"] == 1
+    assert training.TrainConfig.from_json(noisy.to_json()) == noisy
+    assert training.TrainConfig.from_json(CFG.to_json()) == CFG
+    std = training.input_noise_std(NET, 1)
+    assert std.shape == (NET.n_in,) and np.all(std > 0)   # every IMU input is noised
+    whole, part = str(tmp_path / "whole"), str(tmp_path / "part")
+    training.train(data, whole, noisy, progress=False)
+    clean = _rows(full_run[0])
+    rows = _rows(whole)
+    assert [r["iteration"] for r in rows] == [r["iteration"] for r in clean]
+    assert all(r["train_loss"] != c["train_loss"] for r, c in zip(rows, clean))
+
+    def kill(row):
+        if row["iteration"] == 12:
+            raise _Kill
+    with pytest.raises(_Kill):
+        training.train(data, part, noisy, progress=False, on_validation=kill)
+    training.train(data, part, noisy, progress=False)
+    assert _rows(part) == rows and _state_bytes(part) == _state_bytes(whole)
+
+
 def test_resume_with_another_config_is_refused(data, full_run):
     out, _ = full_run
     with pytest.raises(ValueError, match="another config"):
@@ -129,7 +157,7 @@ def test_non_finite_loss_stops_with_a_clear_error(data, tmp_path):
     (dict(initial_learning_rate=float("nan")), "initial_learning_rate"),
     (dict(drop_factor=1.5), "drop_factor"), (dict(mini_batch_size=0), "mini_batch_size"),
     (dict(sequence_length=True), "sequence_length"), (dict(val_fraction=1.0), "val_fraction"),
-    (dict(lstm={"hidden": 4}), "LSTMConfig"),
+    (dict(lstm={"hidden": 4}), "LSTMConfig"), (dict(input_noise_case=3), "input_noise_case"),
 ])
 def test_bad_train_config_refused(kw, match):
     with pytest.raises(ValueError, match=match):
@@ -296,7 +324,7 @@ def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
     its quasi-random trials (shortened trainings), every seed trained
     with the configuration found at the stage's own length (the learning-rate schedule
     stretched with it) and its own seed, the Fig. 7 analogue written, the tuning
-    recorded; here with the extended input set."""
+    recorded; here with the extended input set and noisy training inputs."""
     import shutil
 
     from jax4wis import bayesopt as bo
@@ -309,7 +337,7 @@ def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
     shutil.copytree(data, out / "lstm-data")      # the stage's data, already made
     n = reproduce.BO_INITIAL   # the GP-EI proposals that follow are bayesopt's (tested there)
     cfg = reproduce.ReproduceConfig(bo_trials=n, lstm_seeds=2, epochs=3, seed=5,
-                                    inputs="extended")
+                                    inputs="extended", train_noise=1)
     ests, info = reproduce._lstm(cfg, str(out), False, lambda m: None)
     assert len(ests) == 2 and info["source"] == "tuned" and info["seeds"] == [5, 6]
     trials = bo.load_log(str(out / "lstm-tune" / "trials.jsonl"))[1]
@@ -328,6 +356,7 @@ def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
         got = json.load(open(out / run / "train_config.json"))["train_config"]
         assert got == {**want, "seed": 5 + k}, run
     assert info["train_config"] == {**want, "seed": "seed + k"} and info["inputs"] == "extended"
+    assert found["input_noise_case"] == 1 == info["train_noise_case"]   # trials and seeds
     # the extended input set, in trials and seeds: 20 channels, the commands among them
     assert found["lstm"]["input_channels"] == list(lstm.INPUT_SETS["extended"])
     assert len(ests[1].config.input_channels) == 20

@@ -283,6 +283,10 @@ def _build_parser():
                    "--full 100 over Table II's ranges), then train the seeds with the "
                    "configuration found at full length; draws the Fig. 7 analogue. 0: no "
                    "tuning, the default configuration")
+    r.add_argument("--epochs", type=int, default=None, metavar="N",
+                   help="epochs of each seed's training (default 15; Table II: 500-700), "
+                   "with the tuned learning-rate schedule stretched to them; not with "
+                   "--full, whose trials are full trainings")
     r.add_argument("--pretrained", action="store_true",
                    help="use the shipped LSTM instead of training one")
     r.add_argument("--lstm-seeds", type=int, default=3, metavar="N",
@@ -300,6 +304,11 @@ def _build_parser():
                    "friction map; default, data drawn like the use, as the paper's were), "
                    "or random MPC weights (Q 1-50, R 1-1000) with the APF planned for the "
                    "nominal road; ignored with --pretrained")
+    r.add_argument("--train-noise", type=int, choices=(0, 1, 2), default=0, metavar="CASE",
+                   help="add Table VI's noise of case CASE to the LSTMs' training inputs, "
+                   "a fresh draw each iteration (default 0: clean, as the paper trained); "
+                   "1 gives much smaller force errors from noisy sensors and somewhat "
+                   "larger from clean ones (docs/estimators.md); ignored with --pretrained")
     r.add_argument("--sweep", type=int, default=None,
                    help="sweep scenarios per estimator (default 256; --full 1024)")
     r.add_argument("--seconds", type=_duration(), default=10.0,
@@ -509,11 +518,18 @@ def _cmd_reproduce(a):
         raise UsageError(f"--lstm-seeds must be >= 1, got {a.lstm_seeds}")
     kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed,
           "all_pairs": a.all_pairs, "lstm_seeds": a.lstm_seeds, "inputs": a.inputs,
-          "training_data": a.training_data}
+          "training_data": a.training_data, "train_noise": a.train_noise}
     if a.sweep is not None:
         if a.sweep < 0:
             raise UsageError(f"--sweep must be >= 0, got {a.sweep}")
         kw["sweep"] = a.sweep
+    if a.epochs is not None:
+        if a.epochs < 1:
+            raise UsageError(f"--epochs must be >= 1, got {a.epochs}")
+        if a.full:
+            raise UsageError("--epochs: not with --full (its GP-EI trials are full "
+                             "trainings, Table II's 500-700 epochs)")
+        kw["epochs"] = a.epochs
     if a.bo_trials is not None:
         if a.bo_trials < 0:
             raise UsageError(f"--bo-trials must be >= 0, got {a.bo_trials}")

@@ -366,6 +366,8 @@ def report(res, figures=()) -> str:
         lines += [f"LSTM: {lstm.get('source', '?')}" + (f" ({lstm['path']})" if "path" in lstm
                                                         else "")
                   + (f", inputs {lstm['inputs']} ({inputs})" if inputs else "")
+                  + (f", trained with Table VI case-{lstm['train_noise_case']} noise on its "
+                     "inputs" if lstm.get("train_noise_case") else "")
                   + ("; one trained network is one sample." if n == 1 else
                      f"; {n} networks trained with different seeds: the claims below are "
                      "judged on each, and the other tables show the median one."), ""]

@@ -73,8 +73,9 @@ class ReproduceConfig:
       seconds: [s] length of every closed-loop run (paper: 10).
       sweep: random scenarios per estimator (>= 256 for the study; tests use fewer).
       data_scenarios, data_seconds: closed-loop training runs for the LSTM.
-      epochs: LSTM training epochs (other hyperparameters: ``training.TrainConfig``),
-        when ``bo_trials`` is 0.
+      epochs: each seed's training epochs (untuned, the other hyperparameters are
+        ``training.TrainConfig``'s; tuned in a shortened-trial space, the configuration
+        found with its schedule stretched to them; unused in the "paper" space).
       bo_trials, bo_space: > 0 tunes the LSTM's eight hyperparameters (Table II) by GP-EI
         first (``jax4wis.apps.tune_lstm``; ``BO_INITIAL`` quasi-random trials, then
         GP-EI proposals) and trains the seeds with the configuration it found; its trials
@@ -94,6 +95,10 @@ class ReproduceConfig:
         data drawn like the use as the paper's were; or "random" MPC weights and a
         nominal-road planner (more varied driving, worse estimates in this loop:
         docs/estimators.md).
+      train_noise: Table VI noise case (0, 1 or 2) added to the LSTMs' training inputs
+        (``training.TrainConfig.input_noise_case``): 0, the paper's clean training (the
+        default); 1 trades some accuracy on clean sensors for much less error on noisy
+        ones (docs/estimators.md, held-out scenes).
       controllers, estimators: which paper-scene runs to make (4wisd-dyc and the EKF and
         LSTM are needed for the noise cases and the report).
       all_pairs: fws and 4wis on the paper scene with every estimator, not only with
@@ -113,6 +118,7 @@ class ReproduceConfig:
     lstm_seeds: int = 3
     inputs: str = "imu"
     training_data: str = "study"
+    train_noise: int = 0
     controllers: tuple = closed_loop.CONTROLLERS
     estimators: tuple = ESTIMATORS
     all_pairs: bool = False
@@ -126,6 +132,8 @@ class ReproduceConfig:
                              "required")
         from jax4wis import lstm
         from jax4wis import loopdata
+        if self.train_noise not in (0, 1, 2) or isinstance(self.train_noise, bool):
+            raise ValueError(f"train_noise: 0, 1 or 2, got {self.train_noise!r}")
         if self.training_data not in loopdata.LIKE:
             raise ValueError(f"training_data: one of {loopdata.LIKE}, got {self.training_data!r}")
         from jax4wis.apps import tune_lstm
@@ -288,7 +296,8 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
                           progress=progress, like=cfg.training_data)
     info, tuned = {}, None
     untuned = training.TrainConfig(max_epochs=cfg.epochs, lstm=lstm.LSTMConfig(
-        input_channels=lstm.INPUT_SETS[cfg.inputs], rate_hz=loopdata.RATE_HZ))
+        input_channels=lstm.INPUT_SETS[cfg.inputs], rate_hz=loopdata.RATE_HZ),
+        input_noise_case=cfg.train_noise)
     if cfg.bo_trials > 0:
         from jax4wis.apps import tune_lstm
 
@@ -340,6 +349,7 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
                      "best_iteration": summary["best_iteration"]})
     return ests, {"source": "tuned" if cfg.bo_trials else "trained", "inputs": cfg.inputs,
                   "training_data": cfg.training_data,
+                  **({"train_noise_case": cfg.train_noise} if cfg.train_noise else {}),
                   "seeds": [cfg.seed + k for k in range(cfg.lstm_seeds)],
                   "train_config": {**base.to_json(), "seed": "seed + k"}, "runs": runs, **info}
 

@@ -12,7 +12,7 @@ networks of: the on-the-road-and-no-collision rate over the feasible scenes
 error and mean and worst-wheel Fy and Fx RMSE.
 
     python sim/lstm_heldout.py --runs study=runs/reproduce random=runs/reproduce-random \\
-        --out docs/figures          # lstm-heldout.json and lstm-heldout.md
+        --out docs/figures          # lstm-heldout-case1.json and .md
 """
 
 from __future__ import annotations
@@ -100,7 +100,8 @@ def main(argv=None):
     ap.add_argument("--noise-case", type=int, default=1, choices=(0, 1),
                     help="sensor noise of Table VI (default 1, as the sweep)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the held-out scenes")
-    ap.add_argument("--out", default=None, help="folder for lstm-heldout.json and .md")
+    ap.add_argument("--out", default=None,
+                    help="folder for lstm-heldout-caseN.json and .md (N: --noise-case)")
     a = ap.parse_args(argv)
     runs, folders = {}, {}
     for item in a.runs:
@@ -142,9 +143,10 @@ def main(argv=None):
     print(table)
     if a.out:
         os.makedirs(a.out, exist_ok=True)
-        with open(os.path.join(a.out, "lstm-heldout.json"), "w") as f:
+        name = os.path.join(a.out, f"lstm-heldout-case{a.noise_case}")
+        with open(name + ".json", "w") as f:
             json.dump(res, f, indent=1)
-        with open(os.path.join(a.out, "lstm-heldout.md"), "w") as f:
+        with open(name + ".md", "w") as f:
             f.write(table)
     return res
 

@@ -50,3 +50,35 @@ def test_estimator_options_refuses_bad_input(tmp_path, args):
     with pytest.raises(SystemExit) as e:
         _load("estimator_options").main(["--out", str(tmp_path), *args])
     assert e.value.code == 2
+
+
+def test_lstm_heldout_runs_every_network_of_each_folder(tmp_path):
+    """Two copies of the shipped LSTM in a reproduce-like folder: both run, in seed order,
+    on the same held-out scenes, so their numbers agree and the range over networks is
+    one point; the JSON and the table are written."""
+    import shutil
+
+    from jax4wis import lstm
+
+    folder = tmp_path / "rep"
+    for run in ("lstm-run", "lstm-run-1"):
+        shutil.copytree(lstm.DEFAULT_WEIGHTS, folder / run / "best")
+    mod = _load("lstm_heldout")
+    assert [n for n, _ in mod.networks(str(folder))] == ["lstm-run", "lstm-run-1"]
+    res = mod.main(["--runs", f"shipped={folder}", "--scenes", "2", "--seconds", "0.3",
+                    "--out", str(tmp_path / "out")])
+    r = res["runs"]["shipped"]
+    a, b = r["networks"]
+    assert a["scenes"] == res["feasible_scenes"] >= 1 and a["failed_runs"] == 0
+    for k in mod.KEYS:
+        assert a[k] == b[k] and r["over_networks"][k]["range"] == [a[k], a[k]]
+    assert json.loads((tmp_path / "out" / "lstm-heldout-case1.json").read_text())[
+        "stream"] == mod.STREAM
+    assert "| shipped | 2 |" in (tmp_path / "out" / "lstm-heldout-case1.md").read_text()
+
+
+@pytest.mark.parametrize("runs", [["nolabel"], ["x={missing}"]])
+def test_lstm_heldout_refuses_bad_folders(tmp_path, runs):
+    with pytest.raises(SystemExit) as e:
+        _load("lstm_heldout").main(["--runs", *[r.format(missing=tmp_path) for r in runs]])
+    assert e.value.code == 2

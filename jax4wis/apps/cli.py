@@ -284,7 +284,7 @@ def _build_parser():
                    "configuration found at full length; draws the Fig. 7 analogue. 0: no "
                    "tuning, the default configuration")
     r.add_argument("--epochs", type=int, default=None, metavar="N",
-                   help="epochs of each seed's training (default 15; Table II: 500-700), "
+                   help="epochs of each seed's training (default 40; Table II: 500-700), "
                    "with the tuned learning-rate schedule stretched to them; not with "
                    "--full, whose trials are full trainings")
     r.add_argument("--pretrained", action="store_true",

@@ -111,7 +111,7 @@ class ReproduceConfig:
     sweep: int = 256
     data_scenarios: int = 96
     data_seconds: float = 10.0
-    epochs: int = 15
+    epochs: int = 40
     bo_trials: int = 8
     bo_space: str = "budget"
     pretrained: bool = False

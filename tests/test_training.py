@@ -241,6 +241,8 @@ def test_script_help_and_bad_input(data, tmp_path, capsys):
     for argv, match in [(["--data", str(tmp_path), "--out", "x"], "not a data set"),
                         (["--data", data, "--out", "x", "--epochs", "zero"], "invalid int"),
                         (["--data", data, "--out", "x", "--epochs", "0"], "max_epochs"),
+                        (["--data", data, "--out", "x", "--input-noise", "3"],
+                         "input_noise_case"),
                         (["--data", data, "--out", "x", "--inputs", "yaw,bogus"], "bogus"),
                         (["--out", "x"], "--data")]:
         assert mod.main(argv) == 2

@@ -59,6 +59,9 @@ def _parser(prog):
                    "signals roll_rate,pitch_rate,yaw_rate,roll,yaw)")
     p.add_argument("--seed", type=int, help="seed (init, split, shuffling; default 0)")
     p.add_argument("--val-fraction", type=float, help="validation share of scenarios (0.2)")
+    p.add_argument("--input-noise", type=int, metavar="CASE",
+                   help="Table VI noise case (1 or 2) added to the training inputs, a fresh "
+                   "draw each iteration (default 0: clean; validation stays clean)")
     p.add_argument("--max-seconds", type=float, help="stop (resumable) after this long [s]")
     p.add_argument("--restart", action="store_true",
                    help="start over instead of resuming what --out holds")
@@ -85,7 +88,7 @@ def _config(a, rate_hz):
             "gradient_threshold": a.gradient_threshold, "initial_learning_rate": a.lr,
             "drop_period": a.drop_period, "drop_factor": a.drop_factor,
             "mini_batch_size": a.batch, "sequence_length": a.sequence_length, "seed": a.seed,
-            "val_fraction": a.val_fraction}
+            "val_fraction": a.val_fraction, "input_noise_case": a.input_noise}
     return dataclasses.replace(cfg, **{k: v for k, v in over.items() if v is not None})
 
 

@@ -63,12 +63,14 @@ KEYS = ("on_road_no_collision", "median_max_departure_m", "median_max_beta_error
 
 
 def over_networks(per_net):
-    """Median and [min, max] over a folder's networks of each number."""
+    """Median and [min, max] over a folder's networks of each number (``reproduce.spread``,
+    as the report's over-seeds numbers)."""
+    from jax4wis.apps.reproduce import spread
+
     out = {}
     for k in KEYS:
-        v = [p[k] for p in per_net if p[k] is not None]
-        out[k] = ({"median": float(np.median(v)), "range": [float(min(v)), float(max(v))]}
-                  if v else None)
+        s = spread(p[k] for p in per_net)
+        out[k] = {"median": s["median"], "range": [s["min"], s["max"]]} if s else None
     return out
 
 

@@ -128,3 +128,41 @@ def compute(log, scene: apf.Scene, speed, params, dt, seconds):
         "final_toe_deg": float(np.rad2deg(np.max(np.abs(g["delta"][-1, 0::2]
                                                         - g["delta"][-1, 1::2])))),
     }
+
+
+def finite(log) -> bool:
+    """Whether every field of a run's log is finite (a run that went non-finite has no
+    metrics: ``compute`` of it would be NaN)."""
+    return all(np.all(np.isfinite(np.asarray(v, np.float64))) for v in log)
+
+
+def summarize(ms) -> dict:
+    """Per-scene metrics of several runs, summarised by one rule for every caller (the
+    study's sweep, the held-out and option scripts, ``jax4wis simulate``).
+
+    ``ms``: ``compute``'s dicts, None for a run whose log went non-finite. Every rate is
+    over all runs, and a non-finite run counts as having left the road (the car was lost,
+    as when it spins off); ``nonfinite_runs`` says how many. Medians are over the finite
+    runs (None if there are none): max departure, its 90th percentile, max side-slip
+    error, and per run the mean and worst-wheel Fy RMSE and worst-wheel Fx RMSE.
+    """
+    ms = list(ms)
+    ok = [m for m in ms if m is not None]
+    n = len(ms)
+
+    def rate(f):   # over all runs; f(None) is a non-finite run's value
+        return float(np.mean([bool(f(m)) for m in ms])) if n else None
+
+    def med(f, q=50):
+        return float(np.percentile([f(m) for m in ok], q)) if ok else None
+    return {"runs": n, "nonfinite_runs": n - len(ok),
+            "collision_rate": rate(lambda m: m is not None and m["collision"]),
+            "left_road_rate": rate(lambda m: m is None or m["left_road"]),
+            "on_road_no_collision_rate": rate(
+                lambda m: m is not None and not (m["collision"] or m["left_road"])),
+            "median_max_departure_m": med(lambda m: m["max_departure_m"]),
+            "p90_max_departure_m": med(lambda m: m["max_departure_m"], 90),
+            "median_max_beta_error_deg": med(lambda m: m["max_beta_error_deg"]),
+            "median_mean_fy_rmse_N": med(lambda m: np.mean(list(m["rmse_fy_N"].values()))),
+            "median_worst_fy_rmse_N": med(lambda m: max(m["rmse_fy_N"].values())),
+            "median_worst_fx_rmse_N": med(lambda m: max(m["rmse_fx_N"].values()))}

@@ -57,7 +57,10 @@ def loop_config(name) -> closed_loop.LoopConfig:
 
 def _row(log, scen, speed, params, dt, seconds, mu_mode):
     """Metrics, and the mean |assumed - true friction| on the low-mu road (the assumed one
-    is the estimate or the nominal; none with the oracle friction, which is exact)."""
+    is the estimate or the nominal; none with the oracle friction, which is exact). A run
+    that went non-finite has only ``{"nonfinite": True}``."""
+    if not metrics.finite(log):
+        return {"nonfinite": True}
     m = metrics.compute(log, scen.scene, speed, params, dt, seconds)
     live = np.asarray(log.off_road) == 0
     mu, mu_hat = np.asarray(log.mu, np.float64).mean(-1), np.asarray(log.mu_hat, np.float64)
@@ -68,17 +71,18 @@ def _row(log, scen, speed, params, dt, seconds, mu_mode):
 
 
 def _summary(rows):
-    ok = [not (r["collision"] or r["left_road"]) for r in rows]
-    med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
+    """``metrics.summarize`` of the rows (a non-finite run counts as off the road), with
+    counts and the friction error."""
+    s = metrics.summarize(None if r.get("nonfinite") else r for r in rows)
+    n = s["runs"]
     mu_err = [r["mean_abs_mu_error_on_low_mu"] for r in rows
-              if r["mean_abs_mu_error_on_low_mu"] is not None]
-    return {"scenes": len(rows), "on_road_no_collision": float(np.mean(ok)),
-            "collisions": int(sum(r["collision"] for r in rows)),
-            "left_road": int(sum(r["left_road"] for r in rows)),
-            "median_max_departure_m": med("max_departure_m"),
-            "median_max_beta_error_deg": med("max_beta_error_deg"),
-            "median_rmse_fy_N": float(np.median([np.mean(list(r["rmse_fy_N"].values()))
-                                                 for r in rows])),
+              if r.get("mean_abs_mu_error_on_low_mu") is not None]
+    return {"scenes": n, "on_road_no_collision": s["on_road_no_collision_rate"],
+            "collisions": round(s["collision_rate"] * n),
+            "left_road": round(s["left_road_rate"] * n), "nonfinite": s["nonfinite_runs"],
+            "median_max_departure_m": s["median_max_departure_m"],
+            "median_max_beta_error_deg": s["median_max_beta_error_deg"],
+            "median_rmse_fy_N": s["median_mean_fy_rmse_N"],
             "median_mu_error_on_low_mu": float(np.median(mu_err)) if mu_err else None}
 
 
@@ -94,9 +98,10 @@ def markdown(res) -> str:
         rr = ([r["scenes"], f(r["on_road_no_collision"], 3), f(r["median_max_departure_m"]),
                f(r["median_max_beta_error_deg"]), f(r["median_rmse_fy_N"], 0),
                f(r["median_mu_error_on_low_mu"])] if r else ["0"] + [""] * 5)
-        lines.append(f"| {name} | {p['max_departure_m']:.2f} | {p['collision']} / "
-                     f"{p['left_road']} | {f(p['max_beta_error_deg'])} | "
-                     + " | ".join(str(v) for v in rr) + " |")
+        pp = (["non-finite", "", ""] if p.get("nonfinite") else
+              [f"{p['max_departure_m']:.2f}", f"{p['collision']} / {p['left_road']}",
+               f(p["max_beta_error_deg"])])
+        lines.append(f"| {name} | " + " | ".join(pp + [str(v) for v in rr]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -153,7 +158,8 @@ def main(argv=None):
                                 "random_feasible": _summary(feas) if feas else None}
         res["runs"][name] = rows
         s = res["summary"][name]["random_feasible"]
-        print(f"{name:20s} paper {rows[0]['max_departure_m']:.2f} m"
+        print(f"{name:20s} paper " + ("non-finite" if rows[0].get("nonfinite") else
+                                      f"{rows[0]['max_departure_m']:.2f} m")
               + (f"; {s['scenes']} feasible scenes: on road, no collision "
                  f"{s['on_road_no_collision']:.3f}, median {s['median_max_departure_m']:.2f} m"
                  if s else "") + f"  ({time.perf_counter() - t1:.0f} s)", flush=True)

@@ -24,7 +24,6 @@ import os
 import sys
 import time
 
-import numpy as np
 
 #: the random stream of the held-out scenes (reproduce's sweep uses 7)
 STREAM = 13
@@ -43,19 +42,14 @@ def networks(folder):
 
 
 def network_summary(ms, feasible):
-    """One network's numbers over the feasible scenes (a run that failed counts as off
-    the road)."""
-    rows = [m for m, ok in zip(ms, feasible) if ok]
-    good = [m for m in rows if m is not None]
-    ok = [m is not None and not (m["collision"] or m["left_road"]) for m in rows]
-    med = lambda f: float(np.median([f(m) for m in good])) if good else None  # noqa: E731
-    return {"scenes": len(rows), "failed_runs": len(rows) - len(good),
-            "on_road_no_collision": float(np.mean(ok)) if rows else None,
-            "median_max_departure_m": med(lambda m: m["max_departure_m"]),
-            "median_max_beta_error_deg": med(lambda m: m["max_beta_error_deg"]),
-            "median_mean_fy_rmse_N": med(lambda m: np.mean(list(m["rmse_fy_N"].values()))),
-            "median_worst_fy_rmse_N": med(lambda m: max(m["rmse_fy_N"].values())),
-            "median_worst_fx_rmse_N": med(lambda m: max(m["rmse_fx_N"].values()))}
+    """One network's numbers over the feasible scenes (``metrics.summarize``: a run that
+    went non-finite counts as off the road)."""
+    from jax4wis import metrics
+
+    s = metrics.summarize(m for m, ok in zip(ms, feasible) if ok)
+    return {"scenes": s["runs"], "failed_runs": s["nonfinite_runs"],
+            "on_road_no_collision": s["on_road_no_collision_rate"],
+            **{k: s[k] for k in KEYS[1:]}}
 
 
 KEYS = ("on_road_no_collision", "median_max_departure_m", "median_max_beta_error_deg",

@@ -44,6 +44,9 @@ STREAM = 11
 
 
 def _row(log, scen, speed, params, dt, seconds):
+    """Metrics of one run, or ``{"nonfinite": True}`` for a run that went non-finite."""
+    if not metrics.finite(log):
+        return {"nonfinite": True}
     r = metrics.compute(log, scen.scene, speed, params, dt, seconds)
     d = np.rad2deg(np.asarray(log.delta[-1], np.float64))
     return {**r, "final_toe_deg": [float(d[0] - d[1]), float(d[2] - d[3])],
@@ -102,27 +105,36 @@ def main(argv=None):
     for name in SETTINGS:
         rp = [r for r in rows if r["setting"] == name and r["scene"] == "paper"]
         rr = [r for r in rows if r["setting"] == name and r["scene"] == "random"]
+        # metrics.summarize: rates over all scenes, a non-finite run counted off the road
+        s = metrics.summarize(None if r.get("nonfinite") else r for r in rr) if rr else None
+        toe = [r["final_toe_deg"] for r in rr if not r.get("nonfinite")]
         summary[name] = {
-            "paper": [{k: r[k] for k in ("mu_low", "max_departure_m", "collision",
-                                         "left_road", "final_toe_deg", "max_steer_deg",
-                                         "qp_not_converged_steps")} for r in rp],
+            "paper": [{k: r.get(k) for k in ("mu_low", "nonfinite", "max_departure_m",
+                                             "collision", "left_road", "final_toe_deg",
+                                             "max_steer_deg", "qp_not_converged_steps")
+                       if k in r} for r in rp],
             "random": None if not rr else {
-                "scenes": len(rr),
-                "on_road_no_collision": float(np.mean([not (r["collision"] or r["left_road"])
-                                                       for r in rr])),
-                "collision_rate": float(np.mean([r["collision"] for r in rr])),
-                "median_max_departure_m": float(np.median([r["max_departure_m"] for r in rr])),
-                "max_abs_final_toe_deg": float(np.max(np.abs([r["final_toe_deg"] for r in rr])))}}
+                "scenes": s["runs"], "nonfinite": s["nonfinite_runs"],
+                "on_road_no_collision": s["on_road_no_collision_rate"],
+                "collision_rate": s["collision_rate"],
+                "median_max_departure_m": s["median_max_departure_m"],
+                "max_abs_final_toe_deg": float(np.max(np.abs(toe))) if toe else None}}
         for r in rp:
+            if r.get("nonfinite"):
+                print(f"{name:13} paper mu_low {r['mu_low']:4.2f}: went non-finite")
+                continue
             print(f"{name:13} paper mu_low {r['mu_low']:4.2f}: max departure "
                   f"{r['max_departure_m']:5.2f} m, collision {r['collision']}, left road "
                   f"{r['left_road']}, toe {r['final_toe_deg'][0]:+.2f}/{r['final_toe_deg'][1]:+.2f} "
                   f"deg, max steer {r['max_steer_deg']:.1f} deg")
         s = summary[name]["random"]
         if s:
+            f = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
             print(f"{name:13} {s['scenes']} random scenes: on road, no collision "
-                  f"{s['on_road_no_collision']:.2f}, median max departure "
-                  f"{s['median_max_departure_m']:.2f} m, max |toe| {s['max_abs_final_toe_deg']:.2f} deg")
+                  f"{f(s['on_road_no_collision'])}, median max departure "
+                  f"{f(s['median_max_departure_m'])} m, max |toe| "
+                  f"{f(s['max_abs_final_toe_deg'])} deg"
+                  + (f", {s['nonfinite']} non-finite" if s["nonfinite"] else ""))
 
     import matplotlib
     matplotlib.use("Agg")

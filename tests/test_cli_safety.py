@@ -126,6 +126,8 @@ def test_evaluate_and_tune_outs_that_cannot_be_created(data, tmp_path):
     (["simulate", "--scenarios", "100000000"], "of memory"),
     (["reproduce", "--epochs", "0"], "--epochs must be >= 1"),
     (["reproduce", "--full", "--epochs", "40"], "--epochs: not with --full"),
+    (["reproduce", "--sequence-seconds", "11"], "sequence_seconds: from 0.01 s"),
+    (["reproduce", "--sequence-seconds", "nan"], "sequence_seconds: from 0.01 s"),
 ])
 def test_ranges_and_size_guards(tmp_path, argv, needle):
     out = tmp_path / "out"

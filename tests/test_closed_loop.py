@@ -161,3 +161,26 @@ def test_force_rmse_is_over_the_steps_before_the_run_was_stopped(straight_runs):
     np.testing.assert_allclose([m["rmse_fy_N"][w] for w in ("FL", "FR", "RL", "RR")], want,
                                rtol=1e-12)
     assert m["rmse_steps"] == 60
+
+
+def test_summary_counts_a_nonfinite_run_as_off_the_road():
+    """``metrics.summarize``, the one rule of every sweep summary: rates over all runs, a
+    non-finite run (None) off the road and not a collision; medians over the finite runs."""
+    def run(dep, col, left, fy, fx, beta):
+        return {"max_departure_m": dep, "collision": col, "left_road": left,
+                "max_beta_error_deg": beta, "rmse_fy_N": dict(zip("ABCD", fy)),
+                "rmse_fx_N": dict(zip("ABCD", fx))}
+    ms = [run(0.1, False, False, [10, 20, 30, 40], [1, 2, 3, 4], 0.5),
+          run(0.3, True, False, [50, 60, 70, 80], [5, 6, 7, 9], 1.5),
+          run(2.0, False, True, [90, 90, 90, 90], [8, 8, 8, 8], 3.0), None]
+    s = metrics.summarize(ms)
+    assert (s["runs"], s["nonfinite_runs"]) == (4, 1)
+    assert (s["collision_rate"], s["left_road_rate"], s["on_road_no_collision_rate"]) == (
+        0.25, 0.5, 0.25)
+    assert s["median_max_departure_m"] == 0.3 and s["median_max_beta_error_deg"] == 1.5
+    assert s["p90_max_departure_m"] == pytest.approx(0.3 + 0.8 * 1.7)
+    assert s["median_mean_fy_rmse_N"] == 65.0           # of 25, 65, 90
+    assert (s["median_worst_fy_rmse_N"], s["median_worst_fx_rmse_N"]) == (80, 8)
+    empty = metrics.summarize([None, None])
+    assert empty["left_road_rate"] == 1.0 and empty["median_max_departure_m"] is None
+    assert metrics.summarize([])["on_road_no_collision_rate"] is None

@@ -326,24 +326,31 @@ def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
     its quasi-random trials (shortened trainings), every seed trained
     with the configuration found at the stage's own length (the learning-rate schedule
     stretched with it) and its own seed, the Fig. 7 analogue written, the tuning
-    recorded; here with the extended input set and noisy training inputs."""
+    recorded; here with the extended input set, noisy training inputs and the sequence
+    length fixed by the user (out of the space: every trial and seed has it)."""
     import shutil
 
     from jax4wis import bayesopt as bo
     from jax4wis.apps import reproduce, tune_lstm
 
     space = bo.Space((bo.Real("initial_learning_rate", 0.003, 0.03, log=True),
-                      bo.Integer("max_epochs", 1, 2), bo.Integer("mini_batch_size", 4, 5)))
+                      bo.Integer("max_epochs", 1, 2), bo.Integer("mini_batch_size", 4, 5),
+                      bo.Integer("sequence_length", 20, 40)))
     monkeypatch.setitem(tune_lstm.SPACES, "budget", lambda: space)
     out = tmp_path / "rep"
     shutil.copytree(data, out / "lstm-data")      # the stage's data, already made
     n = reproduce.BO_INITIAL   # the GP-EI proposals that follow are bayesopt's (tested there)
     cfg = reproduce.ReproduceConfig(bo_trials=n, lstm_seeds=2, epochs=3, seed=5,
-                                    inputs="extended", train_noise=1)
+                                    inputs="extended", train_noise=1, sequence_seconds=0.5)
     ests, info = reproduce._lstm(cfg, str(out), False, lambda m: None)
     assert len(ests) == 2 and info["source"] == "tuned" and info["seeds"] == [5, 6]
     trials = bo.load_log(str(out / "lstm-tune" / "trials.jsonl"))[1]
     assert [t.phase for t in trials] == ["initial"] * n
+    assert all("sequence_length" not in t.params for t in trials)
+    assert info["tuning"]["space"] == "budget, sequence length fixed"
+    for t in trials:   # 0.5 s at the loop data's 100 Hz, in every trial's training
+        path = out / "lstm-tune" / "trials" / f"{t.index:03d}" / "train_config.json"
+        assert json.load(open(path))["train_config"]["sequence_length"] == 50
     assert bo.log_config(str(out / "lstm-tune" / "trials.jsonl")).n_initial == n
     best = min((t for t in trials if t.status == "ok"), key=lambda t: t.value)
     t = info["tuning"]
@@ -359,6 +366,7 @@ def test_reproduce_tunes_then_trains_its_seeds_with_the_configuration_found(
         assert got == {**want, "seed": 5 + k}, run
     assert info["train_config"] == {**want, "seed": "seed + k"} and info["inputs"] == "extended"
     assert found["input_noise_case"] == 1 == info["train_noise_case"]   # trials and seeds
+    assert found["sequence_length"] == 50 == info["train_config"]["sequence_length"]
     # the extended input set, in trials and seeds: 20 channels, the commands among them
     assert found["lstm"]["input_channels"] == list(lstm.INPUT_SETS["extended"])
     assert len(ests[1].config.input_channels) == 20

@@ -304,6 +304,12 @@ def _build_parser():
                    "friction map; default, data drawn like the use, as the paper's were), "
                    "or random MPC weights (Q 1-50, R 1-1000) with the APF planned for the "
                    "nominal road; ignored with --pretrained")
+    r.add_argument("--sequence-seconds", type=float, default=None, metavar="S",
+                   help="[s] length of the LSTMs' training chunks, fixed instead of tuned "
+                   "(default: the GP-EI stage chooses it, 1-4 s; 2 s without tuning; "
+                   "Table II: 6.5 s, which did worse on held-out scenes with this data, "
+                   "docs/estimators.md); at most the 10 s of each training run; ignored "
+                   "with --pretrained")
     r.add_argument("--train-noise", type=int, choices=(0, 1, 2), default=0, metavar="CASE",
                    help="add Table VI's noise of case CASE to the LSTMs' training inputs, "
                    "a fresh draw each iteration (default 0: clean, as the paper trained); "
@@ -518,7 +524,8 @@ def _cmd_reproduce(a):
         raise UsageError(f"--lstm-seeds must be >= 1, got {a.lstm_seeds}")
     kw = {"pretrained": a.pretrained, "seconds": a.seconds, "seed": a.seed,
           "all_pairs": a.all_pairs, "lstm_seeds": a.lstm_seeds, "inputs": a.inputs,
-          "training_data": a.training_data, "train_noise": a.train_noise}
+          "training_data": a.training_data, "train_noise": a.train_noise,
+          "sequence_seconds": a.sequence_seconds}
     if a.sweep is not None:
         if a.sweep < 0:
             raise UsageError(f"--sweep must be >= 0, got {a.sweep}")
@@ -719,7 +726,7 @@ def _cmd_simulate(a):
         for i, sp in enumerate(specs):
             g = jax.tree.map(lambda v: np.asarray(v)[i], logs)
             sc_i = jax.tree.map(lambda v: v[i], scen)
-            if not all(np.all(np.isfinite(np.asarray(v))) for v in g):
+            if not metrics.finite(g):
                 bad = [k for k, v in g._asdict().items() if not np.all(np.isfinite(v))]
                 rows.append({"scenario": sp, "metrics": None, "nonfinite_fields": bad})
                 continue
@@ -737,13 +744,9 @@ def _cmd_simulate(a):
         ok_rows = [r for r in rows if r["metrics"] is not None]
         if len(rows) > 1:
             ms = [r["metrics"] for r in ok_rows]
+            # metrics.summarize: rates over all runs, a non-finite one counted off the road
             result["summary"] = {
-                "scenarios": len(rows),
-                "nonfinite_runs": len(rows) - len(ok_rows),
-                "collision_rate": float(np.mean([m["collision"] for m in ms])) if ms else None,
-                "left_road_rate": float(np.mean([m["left_road"] for m in ms])) if ms else None,
-                "median_max_departure_m": (float(np.median([m["max_departure_m"] for m in ms]))
-                                           if ms else None),
+                "scenarios": len(rows), **metrics.summarize(r["metrics"] for r in rows),
                 "qp_not_converged_steps_total": int(sum(m["qp_not_converged_steps"] for m in ms)),
             }
             if ok_rows:

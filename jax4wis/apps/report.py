@@ -243,15 +243,17 @@ def sweep_sentences(sweep) -> list[str]:
     out = []
     for key, sw in sweep.items():
         f = sw["summary"]["feasible"]
-        n = f["runs"] - f["nonfinite_runs"]
+        n = f["runs"]   # every rate is over all runs, a non-finite one off the road
         if n <= 0:
             continue
         col, off = round(f["collision_rate"] * n), round(f["left_road_rate"] * n)
         ok = round(f["on_road_no_collision_rate"] * n)
+        dep = f["median_max_departure_m"]
         out.append(f"{key}: of {n} feasible scenes, {ok} on the road and clear of the obstacle"
                    f" ({100 * ok / n:.1f} %), {col} hit the obstacle, {off} left the road"
-                   + (f", {f['nonfinite_runs']} non-finite" if f["nonfinite_runs"] else "")
-                   + f"; median max departure {f['median_max_departure_m']:.2f} m.")
+                   + (f" ({f['nonfinite_runs']} of them non-finite)" if f["nonfinite_runs"]
+                      else "")
+                   + ("" if dep is None else f"; median max departure {dep:.2f} m") + ".")
     return out
 
 
@@ -319,7 +321,7 @@ def _sweep_table(sweep):
              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for key, sw in sweep.items():
         s, f = sw["summary"], sw["summary"]["feasible"]
-        nf, na = f["runs"] - f["nonfinite_runs"], s["runs"] - s["nonfinite_runs"]
+        nf, na = f["runs"], s["runs"]   # rates over all runs (metrics.summarize)
         lines.append(f"| {key} | {s['runs']} | {f['runs']} | {_count(f['collision_rate'], nf)} | "
                      f"{_count(f['left_road_rate'], nf)} | "
                      f"{_count(f['on_road_no_collision_rate'], nf)} | "

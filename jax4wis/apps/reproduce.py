@@ -95,6 +95,11 @@ class ReproduceConfig:
         data drawn like the use as the paper's were; or "random" MPC weights and a
         nominal-road planner (more varied driving, worse estimates in this loop:
         docs/estimators.md).
+      sequence_seconds: [s] fixes the LSTMs' training chunk length (``TrainConfig.
+        sequence_length`` at the loop data's rate) and leaves it out of the GP-EI space;
+        None (the default): the tuning chooses it (1-4 s in the "budget" space), or
+        ``TrainConfig``'s 2 s without tuning. Table II's 6.5 s was measured worse on
+        held-out scenes with this data (docs/estimators.md, sequence length).
       train_noise: Table VI noise case (0, 1 or 2) added to the LSTMs' training inputs
         (``training.TrainConfig.input_noise_case``): 0, the paper's clean training (the
         default); 1 trades some accuracy on clean sensors for much less error on noisy
@@ -118,6 +123,7 @@ class ReproduceConfig:
     lstm_seeds: int = 3
     inputs: str = "imu"
     training_data: str = "study"
+    sequence_seconds: float | None = None
     train_noise: int = 0
     controllers: tuple = closed_loop.CONTROLLERS
     estimators: tuple = ESTIMATORS
@@ -132,6 +138,12 @@ class ReproduceConfig:
                              "required")
         from jax4wis import lstm
         from jax4wis import loopdata
+        if self.sequence_seconds is not None and not (
+                loopdata.RATE_HZ * self.sequence_seconds >= 1
+                and self.sequence_seconds <= self.data_seconds):
+            raise ValueError(f"sequence_seconds: from {1 / loopdata.RATE_HZ:g} s (one sample) "
+                             f"to data_seconds ({self.data_seconds:g} s), got "
+                             f"{self.sequence_seconds!r}")
         if self.train_noise not in (0, 1, 2) or isinstance(self.train_noise, bool):
             raise ValueError(f"train_noise: 0, 1 or 2, got {self.train_noise!r}")
         if self.training_data not in loopdata.LIKE:
@@ -255,8 +267,7 @@ def _take(log, i):
 
 
 def _metrics(log, scen, seconds):
-    ok = all(np.all(np.isfinite(np.asarray(v, np.float64))) for v in log)
-    if not ok:
+    if not metrics.finite(log):
         return None
     return metrics.compute(log, scen.scene, float(scen.speed), VehicleParams(), CONTROL_DT,
                            seconds)
@@ -298,15 +309,21 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
     untuned = training.TrainConfig(max_epochs=cfg.epochs, lstm=lstm.LSTMConfig(
         input_channels=lstm.INPUT_SETS[cfg.inputs], rate_hz=loopdata.RATE_HZ),
         input_noise_case=cfg.train_noise)
+    if cfg.sequence_seconds is not None:
+        untuned = dataclasses.replace(untuned, sequence_length=sequence_samples(cfg))
     if cfg.bo_trials > 0:
         from jax4wis.apps import tune_lstm
 
         tune_dir = os.path.join(out_dir, "lstm-tune")
         log(f"tuning the LSTM: {cfg.bo_trials} GP-EI trials ({min(BO_INITIAL, cfg.bo_trials)} "
-            f"quasi-random first), {cfg.bo_space} space")
+            f"quasi-random first), {cfg.bo_space} space"
+            + ("" if cfg.sequence_seconds is None else
+               f", sequence length fixed at {cfg.sequence_seconds:g} s"))
         t0 = time.perf_counter()
         # hyperparameters the space leaves out keep the untuned run's values
-        s = tune_lstm.tune(data, tune_dir, cfg.bo_trials, space=cfg.bo_space, seed=cfg.seed,
+        space = (cfg.bo_space if cfg.sequence_seconds is None else
+                 tune_lstm.without(tune_lstm.SPACES[cfg.bo_space](), "sequence_length"))
+        s = tune_lstm.tune(data, tune_dir, cfg.bo_trials, space=space, seed=cfg.seed,
                            progress=progress, base=untuned,
                            n_initial=min(BO_INITIAL, cfg.bo_trials))
         if s.get("best_trial") is None:
@@ -325,7 +342,9 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
         info["tuning"] = {"trials": s["trials"], "failed_trials": s["failed"],
                           "trial_epochs": found.max_epochs,
                           "initial_trials": min(BO_INITIAL, cfg.bo_trials),
-                          "space": s["space"], "best_trial": s["best_trial"],
+                          "space": cfg.bo_space + (", sequence length fixed" if
+                                                   cfg.sequence_seconds is not None else ""),
+                          "best_trial": s["best_trial"],
                           "best_params": s["best_params"],
                           "best_val_rmse_N": s["best_value_val_rmse_N"],
                           "path": "lstm-tune (in the output folder)", "figure": FIG7}
@@ -352,6 +371,13 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
                   **({"train_noise_case": cfg.train_noise} if cfg.train_noise else {}),
                   "seeds": [cfg.seed + k for k in range(cfg.lstm_seeds)],
                   "train_config": {**base.to_json(), "seed": "seed + k"}, "runs": runs, **info}
+
+
+def sequence_samples(cfg: ReproduceConfig) -> int:
+    """``cfg.sequence_seconds`` in samples of the loop data (``loopdata.RATE_HZ``)."""
+    from jax4wis import loopdata
+
+    return max(1, int(round(cfg.sequence_seconds * loopdata.RATE_HZ)))
 
 
 def median_index(ms):
@@ -493,16 +519,9 @@ def sweep_labels(specs):
 
 
 def _rates(ms):
-    """Rates and departures of a list of metrics (None: a non-finite run)."""
-    ok = [m for m in ms if m is not None]
-    mean = lambda k: float(np.mean([m[k] for m in ok])) if ok else None  # noqa: E731
-    dep = [m["max_departure_m"] for m in ok]
-    return {"runs": len(ms), "nonfinite_runs": len(ms) - len(ok),
-            "collision_rate": mean("collision"), "left_road_rate": mean("left_road"),
-            "on_road_no_collision_rate": float(np.mean([not (m["collision"] or m["left_road"])
-                                                        for m in ok])) if ok else None,
-            "median_max_departure_m": float(np.median(dep)) if ok else None,
-            "p90_max_departure_m": float(np.percentile(dep, 90)) if ok else None}
+    """Rates and medians of a list of metrics (None: a non-finite run, counted as having
+    left the road; ``metrics.summarize``)."""
+    return metrics.summarize(ms)
 
 
 #: friction bins of the sweep summary

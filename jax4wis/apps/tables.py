@@ -127,8 +127,7 @@ def sweep_sentence(res) -> str:
     n_all = res["sweep"]["4wisd-dyc/oracle"]["summary"]["runs"]
     n = f["4wisd-dyc/oracle"]["runs"]
     ok = {k: v["on_road_no_collision_rate"] for k, v in f.items()}
-    hits = round(f["4wisd-dyc/oracle"]["collision_rate"]      # a rate over the finite runs
-                 * (n - f["4wisd-dyc/oracle"]["nonfinite_runs"]))
+    hits = round(f["4wisd-dyc/oracle"]["collision_rate"] * n)   # a rate over all runs
     sd = res.get("lstm_seeds")
     if sd:
         r = sd["over_seeds"]["sweep_feasible"]["on_road_no_collision_rate"]
@@ -217,7 +216,7 @@ def targets(res) -> str:
     f = res["sweep"]["4wisd-dyc/oracle"]["summary"]["feasible"]
     n = f["runs"]
     toe = max(mm["final_toe_deg"] for mm in res["paper_scene"].values() if mm is not None)
-    hits = round(f["collision_rate"] * (n - f["nonfinite_runs"]))   # over the finite runs
+    hits = round(f["collision_rate"] * n)   # a rate over all runs (metrics.summarize)
     rows = [("paper scene: max departure", "at most 0.2 m", f"{m['max_departure_m']:.2f} m",
              m["max_departure_m"] <= 0.2),
             ("paper scene: collision", "none", _yes(m["collision"]), not m["collision"]),

@@ -78,6 +78,15 @@ def paper_lstm_space() -> bo.Space:
     return _table_ii((500, 700), (100, 200), (32, 128), (5000, 10000))
 
 
+def without(space: bo.Space, *names) -> bo.Space:
+    """``space`` less the dimensions ``names`` (they then keep the base configuration's
+    values: a hyperparameter fixed by the user instead of tuned)."""
+    missing = [n for n in names if n not in space.names]
+    if missing:
+        raise ValueError(f"not in the space: {missing}; it has {', '.join(space.names)}")
+    return bo.Space(tuple(d for d in space.dims if d.name not in names))
+
+
 SPACES = {"quick": quick_space, "budget": budget_space, "paper": paper_lstm_space}
 
 

@@ -271,17 +271,18 @@ def _friction(params, cfg: LoopConfig, out, mu_hat):
     return dyc.friction_for_bound(cfg.dyc, jnp.mean(out.mu), mu_hat), fz_qs
 
 
-def _sideslip(params, cfg: LoopConfig, c: Carry, s, out, fx, fy):
-    """(beta, vy) from the estimated forces, by ``cfg.sideslip``."""
+def _sideslip(params, cfg: LoopConfig, c: Carry, s, out, fx, fy, scale):
+    """(beta, vy) from the estimated forces, by ``cfg.sideslip``; ``scale`` multiplies
+    the observer's gain (``Scenario.sideslip_scale``; 0: eq. 21-22 open loop)."""
     dt = cfg.plant.control_dt
     if cfg.sideslip == "integrate":
         return models.sideslip_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy, dt)
     mu, fz_qs = _friction(params, cfg, out, c.mu_hat)
     return models.sideslip_observer_step(params, c.beta_hat, s.vx, s.r, s.delta, fx, fy,
-                                         fz_qs, mu, dt, cfg.sideslip_gain)
+                                         fz_qs, mu, dt, cfg.sideslip_gain * scale)
 
 
-def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
+def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est, sideslip_scale=1.0):
     """(fx_hat, fy_hat, beta_hat, vy_hat, ekf state, lstm carry) of the estimator."""
     dt = cfg.plant.control_dt
     if cfg.estimator == "oracle":
@@ -302,14 +303,14 @@ def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est):
         idx = [LOOP_CHANNELS.index(ch) for ch in lstm_est.config.input_channels]
         carry, y = lstm.step(lstm_est, c.lstm, avail[jnp.asarray(idx)])
         fx, fy = y[:4], y[4:8]
-        beta, vy = _sideslip(params, cfg, c, s, out, fx, fy)
+        beta, vy = _sideslip(params, cfg, c, s, out, fx, fy, sideslip_scale)
         return fx, fy, beta, vy, c.ekf, carry
     # "none": linear-tire guess driven by the known motor torques
     vx = jnp.maximum(s.vx, 1.0)
     vy_hat = vx * jnp.tan(c.beta_hat)
     fx = s.torque / params.r_eff
     fy = models.linear_lateral_forces(params, s.delta, vx, vy_hat, s.r)
-    beta, vy = _sideslip(params, cfg, c, s, out, fx, fy)
+    beta, vy = _sideslip(params, cfg, c, s, out, fx, fy, sideslip_scale)
     return fx, fy, beta, vy, c.ekf, c.lstm
 
 
@@ -324,7 +325,7 @@ def step(params: VehicleParams, weights: mpc.MPCWeights, scen: Scenario, c: Carr
     out = vehicle.outputs(params, scen.road, s, Command(zero4, zero4))
     key = jax.random.fold_in(jax.random.key(scen.noise_seed), c.k)
     fx_hat, fy_hat, beta_hat, vy_hat, est_ekf, est_lstm = _estimate(
-        params, cfg, c, s, out, key, scen.noise_gain, lstm_est)
+        params, cfg, c, s, out, key, scen.noise_gain, lstm_est, scen.sideslip_scale)
 
     if cfg.dyc.mu_mode == "estimated":
         fz_qs = models.quasi_static_loads(params, out.ax, out.ay)

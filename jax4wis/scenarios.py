@@ -34,6 +34,11 @@ class Scenario:
     # multiplies the noise standard deviations of ``LoopConfig.noise_case``: with case 1,
     # gains 0, 1 and sqrt(2) give cases 0, 1 and 2 in one compiled batch
     noise_gain: jax.Array = struct.field(default_factory=lambda: jnp.ones((), jnp.float32))
+    # multiplies ``LoopConfig.sideslip_gain`` (the side-slip observer's pull): 0 makes the
+    # observer the paper's open-loop eq. 21-22, so both side-slip estimates run in one
+    # compiled batch (reproduce's report compares them)
+    sideslip_scale: jax.Array = struct.field(
+        default_factory=lambda: jnp.ones((), jnp.float32))
 
 
 #: the paper's scene as a spec (its Section V): 80 km/h, an obstacle 60 m ahead in the

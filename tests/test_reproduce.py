@@ -52,6 +52,21 @@ def test_every_lstm_runs_and_the_tables_show_the_median_one(tiny):
     assert res["lstm_seeds"]["over_seeds"]["paper_scene"]["max_departure_m"]["median"] == deps[rep]
     text = (tiny / "report.md").read_text()
     assert "The LSTM over 3 training seeds (median [min-max])" in text
+    # each network also ran the paper scene with the paper's open-loop side-slip (same
+    # batch, same noise draw): the observer rows are the runs above, the integration
+    # rows another estimate (bit-identical if the scenario's scale had no effect)
+    side = res["sideslip_lstm"]
+    assert len(side["per_seed"]) == 3
+    for p, sd in zip(per, side["per_seed"]):
+        assert sd["observer"]["case0"] == p["paper_scene"]
+        assert sd["observer"]["case1"] == p["noise_cases"]["case1"]["metrics"]
+        for case in ("case0", "case1"):
+            assert (sd["integrate"][case]["max_beta_error_deg"]
+                    != sd["observer"][case]["max_beta_error_deg"])
+    o = side["over_seeds"]["integrate"]["case0"]["max_beta_error_deg"]
+    assert o["median"] == sorted(sd["integrate"]["case0"]["max_beta_error_deg"]
+                                 for sd in side["per_seed"])[1]
+    assert "Side-slip estimate, paper scene, LSTM forces (median [min-max] of 3)" in text
 
 
 def test_tiny_reproduce_writes_everything(tiny):

@@ -97,3 +97,18 @@ def test_loop_config_checks_the_side_slip_settings():
         closed_loop.LoopConfig(sideslip="kalman")
     with pytest.raises(ValueError, match="sideslip_gain"):
         closed_loop.LoopConfig(sideslip_gain=-1.0)
+
+
+def test_a_zero_gain_observer_is_the_integration_bit_for_bit():
+    """``Scenario.sideslip_scale = 0`` zeroes the observer's gain: in the linear range,
+    where the pull is strongest, every step is then eq. 21-22's exactly, so one compiled
+    loop runs both side-slip estimates."""
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        vx, r, beta = rng.uniform(8, 35), rng.uniform(-0.3, 0.3), rng.uniform(-0.05, 0.05)
+        delta, fy = rng.uniform(-0.05, 0.05, 4), rng.uniform(-300, 300, 4)
+        fx, fz = rng.uniform(-200, 200, 4), np.full(4, 4000.0)
+        got = models.sideslip_observer_step(P, beta, vx, r, delta, fx, fy, fz, 0.85, 0.01,
+                                            2.0 * 0.0)
+        ref = models.sideslip_step(P, beta, vx, r, delta, fx, fy, 0.01)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))

@@ -223,6 +223,29 @@ def seeds_table(res) -> list[str]:
     return lines
 
 
+def sideslip_table(res) -> list[str]:
+    """The paper scene with the LSTM's forces: the side-slip observer (the default) against
+    the paper's eq. 21-22 integration, noise-free and case 1 (median [min-max] over the
+    trained networks)."""
+    sl = res.get("sideslip_lstm")
+    if not sl:
+        return []
+    n = len(sl["per_seed"])
+    lines = [f"## Side-slip estimate, paper scene, LSTM forces (median [min-max] of {n})", "",
+             "The DYC and the MPC are fed side-slip from the estimated forces: by the "
+             "observer (the default, eq. 21 pulled toward the axles' linear-tire side-slip) "
+             "or by eq. 21-22 integrated open loop, as the paper does (`LoopConfig.sideslip`; "
+             "here one batch, `Scenario.sideslip_scale` 0).", "",
+             "| side-slip | noise | max departure [m] | max side-slip error [deg] | runs that "
+             "left the road or hit the obstacle |", "| --- | --- | ---: | ---: | ---: |"]
+    for mode, name in (("observer", "observer (default)"), ("integrate", "eq. 21-22 (paper)")):
+        for case, noise in (("case0", "none"), ("case1", "case 1")):
+            o = sl["over_seeds"][mode][case]
+            lines.append(f"| {name} | {noise} | {_sp(o['max_departure_m'])} | "
+                         f"{_sp(o['max_beta_error_deg'])} | {o['failed_runs']} of {n} |")
+    return lines
+
+
 def paper_scene_failures(ps, seconds) -> list[str]:
     """A sentence for every paper-scene run that failed (or none)."""
     bad = [(k, m) for k, m in ps.items() if not clean(m)]
@@ -398,6 +421,8 @@ def report(res, figures=()) -> str:
               "Side-slip error: the largest |beta_hat - beta| before a stop; the EKFs have "
               "their own vy, the LSTM and `none` the side-slip observer "
               "(`LoopConfig.sideslip`, docs/design.md section 4); oracle is exact."]
+    side = sideslip_table(res)
+    lines += ["", *side] if side else []
     lines += ["", "## Sensor noise (Tables V, VI; eq. 58 relative error to the noise-free run)",
               ""] + _noise_table(nc) + [""]
     lines += ["## Monte Carlo sweep (speed 40-120 km/h, obstacle 30-100 m, low-mu patch "
@@ -406,7 +431,8 @@ def report(res, figures=()) -> str:
               "A scene is feasible when a point mass at the friction limit of the road ahead, "
               "at constant speed, can reach the passing offset (0.3 m margin) before the "
               "obstacle without leaving the road (controller-free, jax4wis/feasibility.py). "
-              "Counts are runs out of the finite ones.", ""] if res["sweep"] else []
+              "Rates and counts are over all runs; a run that went non-finite counts as "
+              "having left the road.", ""] if res["sweep"] else []
     if res["sweep"]:
         lines += _sweep_table(res["sweep"]) + [""]
         lines += [f"- {s}" for s in sweep_sentences(res["sweep"])]

@@ -191,6 +191,12 @@ def sweep_specs(n, seed):
     return scenarios.sample(scenarios.SWEEP, n, seed, SWEEP_STREAM)
 
 
+def integration_scene(seed=0, noise_gain=0.0):
+    """The paper scene with the side-slip observer's gain at 0 (``Scenario.sideslip_scale``):
+    side-slip from eq. 21-22 integrated open loop, as the paper estimates it."""
+    return paper_scene(seed, noise_gain).replace(sideslip_scale=_f(0.0))
+
+
 def _scenario(sp, noise_gain=0.0):
     return scenarios.from_spec(sp, noise_gain, jnp.float32, planner=PLANNER)
 
@@ -448,6 +454,9 @@ def _run(out_dir, cfg, progress, log, write):
             gains = [0.0, 1.0, float(np.sqrt(2.0))] if noisy else [0.0]
             scens = [paper_scene(cfg.seed, gn) for gn in gains]
             scens += [_scenario(sp, 1.0 if noisy else 0.0) for sp in specs]
+            k_int = len(scens)   # the LSTM's paper scene with the paper's side-slip too
+            if est == "lstm":
+                scens += [integration_scene(cfg.seed, gn) for gn in (0.0, 1.0)]
             outs = []
             for e in (lstm_ests if est == "lstm" else [None]):  # one compiled loop for all
                 lg = run_batch(ctrl, est, scens, n, noisy, e, progress)
@@ -456,7 +465,10 @@ def _run(out_dir, cfg, progress, log, write):
                     "noise": {case: _metrics(_take(lg, case), paper_scene(), cfg.seconds)
                               for case in ((1, 2) if noisy else ())},
                     "sweep": [_metrics(_take(lg, len(gains) + i), scens[len(gains) + i],
-                                       cfg.seconds) for i in range(len(specs))]}))
+                                       cfg.seconds) for i in range(len(specs))],
+                    **({"integrate": {f"case{c}": _metrics(_take(lg, k_int + c), paper_scene(),
+                                                           cfg.seconds) for c in (0, 1)}}
+                       if est == "lstm" else {})}))
             if est == "lstm":
                 seeds = [o for _, o in outs]
                 rep = median_index([o["paper"] for o in seeds])
@@ -565,7 +577,27 @@ def _results(cfg, paper, noise, sweep, specs, lstm_info, seeds=()):
                                       for sp, lb, m in zip(specs, labels, ms)]}
     if len(seeds) > 1:
         res["lstm_seeds"] = over_seeds(seeds, specs, labels)
+    if seeds and "integrate" in seeds[0]:
+        res["sideslip_lstm"] = sideslip_entry(seeds)
     return res
+
+
+def sideslip_entry(seeds):
+    """The paper scene with the LSTM's forces and each side-slip estimate (the default
+    observer; eq. 21-22 integrated, the paper's), noise-free and with case-1 noise: per
+    network and the ``spread`` over them."""
+    per = [{"observer": {"case0": o["paper"], "case1": o["noise"].get(1)},
+            "integrate": o["integrate"]} for o in seeds]
+    get = lambda ms, k: [None if m is None else m[k] for m in ms]  # noqa: E731
+    over = {}
+    for mode in ("observer", "integrate"):
+        over[mode] = {}
+        for case in ("case0", "case1"):
+            ms = [p[mode][case] for p in per]
+            over[mode][case] = {"max_departure_m": spread(get(ms, "max_departure_m")),
+                                "max_beta_error_deg": spread(get(ms, "max_beta_error_deg")),
+                                "failed_runs": sum(not clean(m) for m in ms)}
+    return {"per_seed": per, "over_seeds": over}
 
 
 def _noise_entry(cases, base):

@@ -336,19 +336,31 @@ def lstm_seeds(res) -> str:
     return "\n".join(lines[2:]).strip() + "\n"
 
 
+def sideslip(res) -> str:
+    """docs/reproduce.md: observer against the paper's eq. 21-22 side-slip (report.md's
+    table)."""
+    from jax4wis.apps.report import sideslip_table
+
+    lines = sideslip_table(res)
+    if not lines:
+        return "No LSTM stage in this run: no side-slip comparison.\n"
+    return "\n".join(lines[4:]).strip() + "\n"
+
+
 BLOCKS = {"paper-scene-short": paper_scene_short, "paper-scene-long": paper_scene_long,
           "sweep-table": sweep_table, "sweep-sentence": sweep_sentence,
           "paper-scene-sentence": paper_scene_sentence, "peer-bullet": peer_bullet,
           "paper-scene-notes": paper_scene_notes, "targets": targets,
           "sweep-failures": sweep_failures, "lstm-seeds": lstm_seeds,
-          "claims-sentence": claims_sentence, "estimator-targets": estimator_targets}
+          "claims-sentence": claims_sentence, "estimator-targets": estimator_targets,
+          "sideslip": sideslip}
 #: the blocks each page must carry (a page that lost one fails the staleness test)
 PAGE_BLOCKS = {"README.md": {"paper-scene-short", "sweep-sentence", "paper-scene-sentence",
                              "peer-bullet", "claims-sentence"},
                os.path.join("docs", "reproduce.md"): {"paper-scene-long", "sweep-table",
                                                       "paper-scene-notes", "targets",
                                                       "sweep-failures", "lstm-seeds",
-                                                      "estimator-targets"}}
+                                                      "estimator-targets", "sideslip"}}
 
 
 def blocks_in(text) -> set:

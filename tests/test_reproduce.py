@@ -144,10 +144,12 @@ if pid == 0:
 
 
 def _lstm_batch():
-    """The LSTM batch of the tiny study: paper scene at three noise gains, two sweep runs
-    (5 scenarios: padded to 8 over 8 devices)."""
+    """The LSTM batch of the tiny study: paper scene at three noise gains, two sweep runs,
+    the paper scene with eq. 21-22 side-slip clean and noisy (7 scenarios: padded to 8
+    over 8 devices; the one-device reference is the tiny study's own program)."""
     return ("[reproduce.paper_scene(0, g) for g in (0.0, 1.0, 2 ** 0.5)] + "
-            "[reproduce._scenario(s, 1.0) for s in reproduce.sweep_specs(2, 0)]")
+            "[reproduce._scenario(s, 1.0) for s in reproduce.sweep_specs(2, 0)] + "
+            "[reproduce.integration_scene(0, g) for g in (0.0, 1.0)]")
 
 
 def test_sharded_over_two_processes_of_four_devices_equals_one_device(tmp_path):

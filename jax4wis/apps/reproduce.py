@@ -32,7 +32,9 @@ bound uses the true mu (``mu_mode="oracle"``); the EKF with the printed covarian
 beside it its peer ``ekf-mf`` (the same filter with the plant's Magic Formula tire at the
 DYC's friction, ``ekf.EKFConfig.magic``: so the peer, unlike the other estimators, also
 knows the true friction; ``sim/estimator_options.py`` runs it with the estimated one);
-side-slip for the LSTM and ``none`` from the observer (``LoopConfig.sideslip``).
+side-slip for the LSTM and ``none`` from the observer (``LoopConfig.sideslip``); the
+LSTM's batch also runs the paper scene with the paper's eq. 21-22 side-slip, clean and
+case 1 (``integration_scene``), for the report's comparison.
 """
 
 from __future__ import annotations

@@ -282,7 +282,7 @@ def _sideslip(params, cfg: LoopConfig, c: Carry, s, out, fx, fy, scale):
                                          fz_qs, mu, dt, cfg.sideslip_gain * scale)
 
 
-def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est, sideslip_scale=1.0):
+def _estimate(params, cfg, c: Carry, s, out, key, gain, lstm_est, sideslip_scale):
     """(fx_hat, fy_hat, beta_hat, vy_hat, ekf state, lstm carry) of the estimator."""
     dt = cfg.plant.control_dt
     if cfg.estimator == "oracle":

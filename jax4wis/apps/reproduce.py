@@ -317,7 +317,8 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
     untuned = training.TrainConfig(max_epochs=cfg.epochs, lstm=lstm.LSTMConfig(
         input_channels=lstm.INPUT_SETS[cfg.inputs], rate_hz=loopdata.RATE_HZ),
         input_noise_case=cfg.train_noise)
-    if cfg.sequence_seconds is not None:
+    fixed_seq = cfg.sequence_seconds is not None   # fixed by the user, not tuned
+    if fixed_seq:
         untuned = dataclasses.replace(untuned, sequence_length=sequence_samples(cfg))
     if cfg.bo_trials > 0:
         from jax4wis.apps import tune_lstm
@@ -325,11 +326,11 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
         tune_dir = os.path.join(out_dir, "lstm-tune")
         log(f"tuning the LSTM: {cfg.bo_trials} GP-EI trials ({min(BO_INITIAL, cfg.bo_trials)} "
             f"quasi-random first), {cfg.bo_space} space"
-            + ("" if cfg.sequence_seconds is None else
+            + ("" if not fixed_seq else
                f", sequence length fixed at {cfg.sequence_seconds:g} s"))
         t0 = time.perf_counter()
         # hyperparameters the space leaves out keep the untuned run's values
-        space = (cfg.bo_space if cfg.sequence_seconds is None else
+        space = (cfg.bo_space if not fixed_seq else
                  tune_lstm.without(tune_lstm.SPACES[cfg.bo_space](), "sequence_length"))
         s = tune_lstm.tune(data, tune_dir, cfg.bo_trials, space=space, seed=cfg.seed,
                            progress=progress, base=untuned,
@@ -350,8 +351,8 @@ def _lstm(cfg: ReproduceConfig, out_dir, progress, log):
         info["tuning"] = {"trials": s["trials"], "failed_trials": s["failed"],
                           "trial_epochs": found.max_epochs,
                           "initial_trials": min(BO_INITIAL, cfg.bo_trials),
-                          "space": cfg.bo_space + (", sequence length fixed" if
-                                                   cfg.sequence_seconds is not None else ""),
+                          "space": cfg.bo_space + (", sequence length fixed" if fixed_seq
+                                                   else ""),
                           "best_trial": s["best_trial"],
                           "best_params": s["best_params"],
                           "best_val_rmse_N": s["best_value_val_rmse_N"],
@@ -532,12 +533,6 @@ def sweep_labels(specs):
             for sp, sc in zip(specs, (scenarios.from_spec(s, planner=PLANNER) for s in specs))]
 
 
-def _rates(ms):
-    """Rates and medians of a list of metrics (None: a non-finite run, counted as having
-    left the road; ``metrics.summarize``)."""
-    return metrics.summarize(ms)
-
-
 #: friction bins of the sweep summary
 MU_BINS = ((0.1, 0.25), (0.25, 0.4), (0.4, 0.6), (0.6, 0.85))
 
@@ -548,8 +543,8 @@ def _summary(ms, specs, labels):
     for lo, hi in MU_BINS:
         sel = [m for m, sp in zip(ms, specs) if lo <= sp["mu_low"] < hi or
                (hi == MU_BINS[-1][1] and sp["mu_low"] == hi)]
-        by_mu.append({"mu_low_range": [lo, hi], **_rates(sel)})
-    return {**_rates(ms), "feasible": _rates(feas),
+        by_mu.append({"mu_low_range": [lo, hi], **metrics.summarize(sel)})
+    return {**metrics.summarize(ms), "feasible": metrics.summarize(feas),
             "feasible_share": float(np.mean([lb["feasible"] for lb in labels]))
             if labels else None, "by_mu_low": by_mu}
 
@@ -584,20 +579,24 @@ def _results(cfg, paper, noise, sweep, specs, lstm_info, seeds=()):
     return res
 
 
+def _field(ms, k):
+    """Field ``k`` of each run's metrics (None for a failed run)."""
+    return [None if m is None else m[k] for m in ms]
+
+
 def sideslip_entry(seeds):
     """The paper scene with the LSTM's forces and each side-slip estimate (the default
     observer; eq. 21-22 integrated, the paper's), noise-free and with case-1 noise: per
     network and the ``spread`` over them."""
     per = [{"observer": {"case0": o["paper"], "case1": o["noise"].get(1)},
             "integrate": o["integrate"]} for o in seeds]
-    get = lambda ms, k: [None if m is None else m[k] for m in ms]  # noqa: E731
     over = {}
     for mode in ("observer", "integrate"):
         over[mode] = {}
         for case in ("case0", "case1"):
             ms = [p[mode][case] for p in per]
-            over[mode][case] = {"max_departure_m": spread(get(ms, "max_departure_m")),
-                                "max_beta_error_deg": spread(get(ms, "max_beta_error_deg")),
+            over[mode][case] = {"max_departure_m": spread(_field(ms, "max_departure_m")),
+                                "max_beta_error_deg": spread(_field(ms, "max_beta_error_deg")),
                                 "failed_runs": sum(not clean(m) for m in ms)}
     return {"per_seed": per, "over_seeds": over}
 
@@ -628,12 +627,11 @@ def over_seeds(seeds, specs, labels):
     for o in seeds:
         summ = _summary(o["sweep"], specs, labels)
         per.append({"paper_scene": o["paper"], "noise_cases": _noise_entry(o["noise"], o["paper"]),
-                    "sweep_feasible": summ["feasible"], "sweep_all": _rates(o["sweep"])})
+                    "sweep_feasible": summ["feasible"], "sweep_all": metrics.summarize(o["sweep"])})
     ps = [p["paper_scene"] for p in per]
-    get = lambda ms, k: [None if m is None else m[k] for m in ms]  # noqa: E731
     out = {"paper_scene": {
-        "max_departure_m": spread(get(ps, "max_departure_m")),
-        "max_beta_error_deg": spread(get(ps, "max_beta_error_deg")),
+        "max_departure_m": spread(_field(ps, "max_departure_m")),
+        "max_beta_error_deg": spread(_field(ps, "max_beta_error_deg")),
         **{f: {w: spread([None if m is None else m[f][w] for m in ps]) for w in WHEELS}
            for f in ("rmse_fx_N", "rmse_fy_N")},
         "failed_runs": sum(not clean(m) for m in ps)}, "noise_cases": {}, "sweep_feasible": {
@@ -648,7 +646,7 @@ def over_seeds(seeds, specs, labels):
         rel = {f: spread([np.mean(list(e[f"relative_error_{f}"].values()))
                           if e and f"relative_error_{f}" in e else None for e in es])
                for f in ("fx", "fy")}
-        out["noise_cases"][case] = {"max_departure_m": spread(get(ms, "max_departure_m")),
+        out["noise_cases"][case] = {"max_departure_m": spread(_field(ms, "max_departure_m")),
                                     "mean_relative_error_fx": rel["fx"],
                                     "mean_relative_error_fy": rel["fy"],
                                     "failed_runs": sum(not clean(m) for m in ms)}

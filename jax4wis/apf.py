@@ -22,7 +22,10 @@ Beyond the paper (docs/design.md section 5): ``for_speed`` scales the velocity f
 v_d and the obstacle field's sigma_x with the planned speed; the heading turns toward
 the field's within a lateral-acceleration bound and never toward a road edge faster than
 the car could stop before it (``turn``), the bound from an assumed friction or, with
-``Scene.plan_road``, from the friction map ahead (``lateral_bound``). With the default
+``Scene.plan_road``, from the friction map ahead (``lateral_bound``); and where the field
+reacts too late to pass (on ice, or an obstacle near at speed), a latest-pass rule
+(``pass_heading``) turns the heading toward the passing side early enough to clear the
+obstacle with most of the friction in reserve. With the default
 constants the reference passes at least 0.3 m beyond the half widths of car and
 obstacle at 40-120 km/h and obstacle distances 30-100 m (one stated exception at
 120 km/h and 30 m) and peaks about 2.5 m left of the lane centre (the paper: 1.8 m).
@@ -71,6 +74,9 @@ class Scene:
     # planner assumes
     a_lat_max: jax.Array = _f(ACCEL_SHARE * MU_NOMINAL * G)
     car_half_width: jax.Array = _f(0.925)  # [m] the car's half width, for the edge bound
+    car_half_length: jax.Array = _f(2.45)  # [m] the car's half length (``pass_heading``)
+    # [m] lateral clearance beyond both half widths the latest-pass rule aims for
+    pass_margin: jax.Array = _f(0.3)
     # the friction map the planner knows (``params.RoadParams``; None: it assumes the
     # friction behind ``a_lat_max`` everywhere). With a map, the bound at a point is
     # ACCEL_SHARE g times the lowest friction the next LOOK_S seconds of road ahead
@@ -104,10 +110,10 @@ def heading(scene: Scene, x, y, vx):
 LOOK_S = 1.0
 
 
-def friction_ahead(road, x, y, vx, look_s=LOOK_S, half_track=0.9):
+def friction_ahead(road, x, y, vx, look_s=LOOK_S, half_track=0.9, n=9):
     """[-] the lowest friction over the next ``look_s`` seconds of road at speed vx from
-    (x, y): the mean of the two wheel tracks (y +- half_track), at 9 points ahead."""
-    xs = x + jnp.maximum(vx, 0.1) * look_s * jnp.linspace(0.0, 1.0, 9)
+    (x, y): the mean of the two wheel tracks (y +- half_track), at ``n`` points ahead."""
+    xs = x + jnp.maximum(vx, 0.1) * look_s * jnp.linspace(0.0, 1.0, n)
     mu = 0.5 * (road_mod.friction(road, xs, y - half_track)
                 + road_mod.friction(road, xs, y + half_track))
     return jnp.min(mu)
@@ -124,19 +130,76 @@ def lateral_bound(scene: Scene, x, y, vx, a_lat=None):
     return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx)
 
 
+#: [s] how far ahead the road-edge bound looks for the friction it may brake the lateral
+#: motion with (``turn``): stopping a lateral speed of 4-5 m/s on a 0.2 road takes 2-3 s,
+#: far longer than ``LOOK_S``; 2, 3 and 4 s tied on the tuning scenes
+EDGE_LOOK_S = 2.0
+#: the share of the approach's lateral-acceleration bound the latest-pass rule plans with
+#: (``pass_heading``); the rest is held in reserve for the steering lag and the tracking
+#: error. Chosen on random and paper-like tuning scenes (0.1-0.5 tried; docs/design.md
+#: section 5)
+PASS_SHARE = 0.1
+
+
+def pass_heading(scene: Scene, x, y, vx, a_app):
+    """[rad] the least heading toward the passing side that still clears the obstacle.
+
+    The car passes on the side with more room between obstacle and road edge (the left
+    in the default layout, as the field does). In that side's coordinate the centre must
+    reach h = obstacle half width + car half width + ``pass_margin`` beyond the obstacle
+    centre line by the time t = d / vx its box reaches the obstacle box (d the gap in
+    X). Planning to use only ``PASS_SHARE`` of the approach's lateral acceleration
+    ``a_app``, the lateral speed it needs now is v = (h - y' - PASS_SHARE a_app t^2 / 2) / t;
+    the heading is asin(v / vx) toward the passing side (v / vx capped at 0.99, which keeps
+    its gradient finite). Returns (side, heading): side
+    +1 (left) or -1, heading in that side's sense, -pi/2 where nothing is needed (v <= 0,
+    the obstacle passed or already cleared)."""
+    vxs = jnp.maximum(vx, 0.1)
+    room_l = scene.edge_left - (scene.obstacle_y + 0.5 * scene.obstacle_width)
+    room_r = (scene.obstacle_y - 0.5 * scene.obstacle_width) - scene.edge_right
+    side = jnp.where(room_l >= room_r, 1.0, -1.0)
+    h = 0.5 * scene.obstacle_width + scene.car_half_width + scene.pass_margin
+    yo = side * (y - scene.obstacle_y)
+    d = scene.obstacle_x - 0.5 * scene.obstacle_length - scene.car_half_length - x
+    t = jnp.maximum(d, 0.0) / vxs
+    v = (h - yo - 0.5 * PASS_SHARE * a_app * t * t) / jnp.maximum(t, 1e-3)
+    need = (d > 0.0) & (yo < h) & (v > 0.0)
+    return side, jnp.where(need, jnp.arcsin(jnp.clip(v / vxs, 0.0, 0.99)), -0.5 * jnp.pi)
+
+
+def _approach_bound(scene: Scene, x, y, vx, a_lat):
+    """[m/s^2] the lateral-acceleration bound over the rest of the approach to the
+    obstacle (the lowest friction from x to the obstacle where the map is known)."""
+    if a_lat is not None:
+        return a_lat
+    if scene.plan_road is None:
+        return scene.a_lat_max
+    t = jnp.maximum(scene.obstacle_x - x, 0.0) / jnp.maximum(vx, 0.1)
+    return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, look_s=t, n=17)
+
+
 def turn(scene: Scene, phi, x, y, vx, dt, a_lat=None):
     """The planner's heading after ``dt`` [s]: ``phi`` turned toward the field's heading
     at (x, y) by at most ``a / vx * dt``, a = ``lateral_bound`` (a path along it asks at
-    most a of lateral acceleration at speed vx)."""
+    most a of lateral acceleration at speed vx).
+
+    Beyond the field (docs/design.md section 5), the target heading is at least
+    ``pass_heading``'s toward the passing side (a field that reacts late, e.g. on ice or
+    at speed with the obstacle near, still leaves the car time to pass), and never
+    toward a road edge faster than the car could still stop its lateral motion before
+    its side reaches the edge, with the friction of the next ``EDGE_LOOK_S`` seconds."""
     target = heading(scene, x, y, vx)
     a = lateral_bound(scene, x, y, vx, a_lat)
-    # and never toward a road edge faster than the car could still stop its lateral
-    # motion before its side reaches the edge: (v sin phi)^2 <= 2 a room
+    side, least = pass_heading(scene, x, y, vx, _approach_bound(scene, x, y, vx, a_lat))
+    target = jnp.where(side > 0, jnp.maximum(target, least), jnp.minimum(target, -least))
+    # (v sin phi)^2 <= 2 a_edge room
+    a_edge = a if (a_lat is not None or scene.plan_road is None) else jnp.minimum(
+        a, ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, EDGE_LOOK_S, n=17))
     vxs = jnp.maximum(vx, 0.1)
     room_l = jnp.maximum(scene.edge_left - scene.car_half_width - y, 0.0)
     room_r = jnp.maximum(y - scene.edge_right - scene.car_half_width, 0.0)
-    up = jnp.arcsin(jnp.minimum(jnp.sqrt(2.0 * a * room_l) / vxs, 1.0))
-    lo = -jnp.arcsin(jnp.minimum(jnp.sqrt(2.0 * a * room_r) / vxs, 1.0))
+    up = jnp.arcsin(jnp.minimum(jnp.sqrt(2.0 * a_edge * room_l) / vxs, 1.0))
+    lo = -jnp.arcsin(jnp.minimum(jnp.sqrt(2.0 * a_edge * room_r) / vxs, 1.0))
     target = jnp.clip(target, lo, up)
     err = jnp.arctan2(jnp.sin(target - phi), jnp.cos(target - phi))
     lim = a / jnp.maximum(vx, 0.1) * dt

@@ -44,6 +44,17 @@ from jax4wis.units import G
 #: the share of the assumed friction the reference may ask as lateral acceleration
 ACCEL_SHARE = 0.8
 
+#: [s] how far ahead the road-edge bound looks for the friction it may brake the
+#: lateral motion with (``turn``, ``Scene.edge_look_s``): stopping 4-5 m/s of lateral
+#: speed on a 0.2 road takes 2-3 s, far longer than ``LOOK_S``; 2, 3 and 4 s tied on the
+#: tuning scenes (sim/planner_rules.py)
+EDGE_LOOK_S = 2.0
+#: the share of the approach's lateral-acceleration bound the latest-pass rule plans with
+#: (``pass_heading``, ``Scene.pass_share``); the rest is held in reserve for the steering
+#: lag and the tracking error. Chosen from 0.05-0.5 on random and paper-like tuning scenes
+#: (sim/planner_rules.py, docs/design.md section 5)
+PASS_SHARE = 0.1
+
 
 def _f(x):
     return struct.field(default=x)
@@ -77,6 +88,11 @@ class Scene:
     car_half_length: jax.Array = _f(2.45)  # [m] the car's half length (``pass_heading``)
     # [m] lateral clearance beyond both half widths the latest-pass rule aims for
     pass_margin: jax.Array = _f(0.3)
+    # [-] share of the approach's lateral-acceleration bound that rule plans with
+    # (``pass_heading``; inf switches the rule off)
+    pass_share: jax.Array = _f(PASS_SHARE)
+    # [s] how far ahead the road-edge bound looks for its friction (``turn``)
+    edge_look_s: jax.Array = _f(EDGE_LOOK_S)
     # the friction map the planner knows (``params.RoadParams``; None: it assumes the
     # friction behind ``a_lat_max`` everywhere). With a map, the bound at a point is
     # ACCEL_SHARE g times the lowest friction the next LOOK_S seconds of road ahead
@@ -130,17 +146,6 @@ def lateral_bound(scene: Scene, x, y, vx, a_lat=None):
     return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx)
 
 
-#: [s] how far ahead the road-edge bound looks for the friction it may brake the lateral
-#: motion with (``turn``): stopping a lateral speed of 4-5 m/s on a 0.2 road takes 2-3 s,
-#: far longer than ``LOOK_S``; 2, 3 and 4 s tied on the tuning scenes
-EDGE_LOOK_S = 2.0
-#: the share of the approach's lateral-acceleration bound the latest-pass rule plans with
-#: (``pass_heading``); the rest is held in reserve for the steering lag and the tracking
-#: error. Chosen on random and paper-like tuning scenes (0.1-0.5 tried; docs/design.md
-#: section 5)
-PASS_SHARE = 0.1
-
-
 def pass_heading(scene: Scene, x, y, vx, a_app):
     """[rad] the least heading toward the passing side that still clears the obstacle.
 
@@ -148,8 +153,8 @@ def pass_heading(scene: Scene, x, y, vx, a_app):
     in the default layout, as the field does). In that side's coordinate the centre must
     reach h = obstacle half width + car half width + ``pass_margin`` beyond the obstacle
     centre line by the time t = d / vx its box reaches the obstacle box (d the gap in
-    X). Planning to use only ``PASS_SHARE`` of the approach's lateral acceleration
-    ``a_app``, the lateral speed it needs now is v = (h - y' - PASS_SHARE a_app t^2 / 2) / t;
+    X). Planning to use only the share k = ``pass_share`` of the approach's lateral
+    acceleration ``a_app``, the lateral speed it needs now is v = (h - y' - k a_app t^2 / 2) / t;
     the heading is asin(v / vx) toward the passing side (v / vx capped at 0.99, which keeps
     its gradient finite). Returns (side, heading): side
     +1 (left) or -1, heading in that side's sense, -pi/2 where nothing is needed (v <= 0,
@@ -162,7 +167,7 @@ def pass_heading(scene: Scene, x, y, vx, a_app):
     yo = side * (y - scene.obstacle_y)
     d = scene.obstacle_x - 0.5 * scene.obstacle_length - scene.car_half_length - x
     t = jnp.maximum(d, 0.0) / vxs
-    v = (h - yo - 0.5 * PASS_SHARE * a_app * t * t) / jnp.maximum(t, 1e-3)
+    v = (h - yo - 0.5 * scene.pass_share * a_app * t * t) / jnp.maximum(t, 1e-3)
     need = (d > 0.0) & (yo < h) & (v > 0.0)
     return side, jnp.where(need, jnp.arcsin(jnp.clip(v / vxs, 0.0, 0.99)), -0.5 * jnp.pi)
 
@@ -187,14 +192,14 @@ def turn(scene: Scene, phi, x, y, vx, dt, a_lat=None):
     ``pass_heading``'s toward the passing side (a field that reacts late, e.g. on ice or
     at speed with the obstacle near, still leaves the car time to pass), and never
     toward a road edge faster than the car could still stop its lateral motion before
-    its side reaches the edge, with the friction of the next ``EDGE_LOOK_S`` seconds."""
+    its side reaches the edge, with the friction of the next ``edge_look_s`` seconds."""
     target = heading(scene, x, y, vx)
     a = lateral_bound(scene, x, y, vx, a_lat)
     side, least = pass_heading(scene, x, y, vx, _approach_bound(scene, x, y, vx, a_lat))
     target = jnp.where(side > 0, jnp.maximum(target, least), jnp.minimum(target, -least))
     # (v sin phi)^2 <= 2 a_edge room
     a_edge = a if (a_lat is not None or scene.plan_road is None) else jnp.minimum(
-        a, ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, EDGE_LOOK_S, n=17))
+        a, ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, scene.edge_look_s, n=17))
     vxs = jnp.maximum(vx, 0.1)
     room_l = jnp.maximum(scene.edge_left - scene.car_half_width - y, 0.0)
     room_r = jnp.maximum(y - scene.edge_right - scene.car_half_width, 0.0)

@@ -138,3 +138,75 @@ def test_turn_never_heads_for_a_road_edge_faster_than_it_can_stop():
     for _ in range(300):   # turning at the rate bound, then held at the edge bound
         phi = float(apf.turn(scene, phi, 50.0, y, V80, 0.01))
     np.testing.assert_allclose(phi, cap, rtol=1e-5)
+
+
+def test_pass_heading_is_its_closed_form():
+    """The least heading of the latest-pass rule against v = (h - y' - k a t^2 / 2) / t,
+    t = d / v_x, written from its definition (h: both half widths + margin beside the
+    obstacle's centre line; d: the X gap between the boxes), on the left in the default
+    layout and mirrored to the right for an obstacle in the left lane."""
+    a, v = 6.0, V80
+    h = 0.5 * 1.8 + 0.925 + 0.3
+
+    def want(x, yo, ox):
+        t = (ox - 0.5 * 4.5 - 0.5 * metrics.CAR_LENGTH - x) / v
+        return np.arcsin((h - yo - 0.5 * apf.PASS_SHARE * a * t * t) / t / v)
+
+    side, least = apf.pass_heading(SCENE, 40.0, 0.5, v, a)
+    assert float(side) == 1.0
+    np.testing.assert_allclose(float(least), want(40.0, 0.5, 60.0), rtol=1e-5)
+    # nothing needed: far enough ahead, already beside at the offset, or past the box
+    for x, y in ((-60.0, 0.0), (40.0, h + 0.01), (60.0, 0.0)):
+        assert float(apf.pass_heading(SCENE, x, y, v, a)[1]) == pytest.approx(-np.pi / 2)
+    left = apf.Scene(obstacle_y=3.5)                  # more room on the right of it
+    side, least = apf.pass_heading(left, 40.0, 3.3, v, a)
+    assert float(side) == -1.0
+    np.testing.assert_allclose(float(least), want(40.0, -(3.3 - 3.5), 60.0), rtol=1e-5)
+
+
+# (speed [km/h], patch mu, patch from, to [m], obstacle [m]): ice over the approach, where
+# the obstacle field turns too late for the bound the ice leaves
+ICE = [(50, 0.1, 30.0, 90.0, 60.0), (67, 0.11, 59.0, 103.0, 73.0), (68, 0.14, 17.0, 70.0, 42.0)]
+
+
+@pytest.mark.parametrize("kmh,mu,x0,x1,obstacle", ICE)
+def test_reference_passes_an_obstacle_on_ice_the_field_alone_would_hit(kmh, mu, x0, x1,
+                                                                       obstacle):
+    """A planner that knows the friction map: with the latest-pass rule the reference
+    clears the box by 0.3 m beyond both half widths on scenes the point-mass label
+    calls feasible; the field alone (the rule switched off) passes closer than that."""
+    from jax4wis import feasibility
+    from jax4wis.params import RoadParams
+
+    v = units.kmh(kmh)
+    road = RoadParams.patch(0.85, mu, x0, x1)
+    scene = apf.for_speed(v, 0.85, obstacle_x=obstacle, plan_road=road)
+    assert feasibility.label(v, scene, road)["feasible"]
+    seconds = (obstacle + 40.0) / v
+
+    def clearance(scene):
+        _, y, x = _path(scene, v, seconds)
+        beside = np.abs(x - obstacle) <= 0.5 * (metrics.CAR_LENGTH + 4.5)
+        return np.min(y[beside])
+
+    assert clearance(scene) > PASS_OFFSET
+    assert clearance(scene.replace(pass_share=np.inf)) < PASS_OFFSET   # the rule off
+
+
+def test_edge_bound_brakes_with_the_friction_of_the_next_two_seconds():
+    """A 0.2 patch 1.5 s ahead (beyond the 1 s the turn-rate bound looks, within the 2 s
+    of the edge bound): the turn rate keeps the dry bound, but the heading toward the
+    edge settles at the lateral speed the patch can still stop within the room left."""
+    from jax4wis.params import RoadParams
+
+    x = 50.0
+    road = RoadParams.patch(0.85, 0.2, x + 1.5 * V80, x + 200.0)
+    scene = apf.Scene(obstacle_x=1e4, lane_y=7.0, a_lane=-5.0, plan_road=road)
+    y = float(scene.edge_left) - float(scene.car_half_width) - 0.3
+    np.testing.assert_allclose(float(apf.lateral_bound(scene, x, y, V80)),
+                               0.8 * 0.85 * 9.81, rtol=1e-4)
+    cap = np.arcsin(np.sqrt(2 * 0.8 * 0.2 * 9.81 * 0.3) / V80)
+    phi = 0.0
+    for _ in range(300):
+        phi = float(apf.turn(scene, phi, x, y, V80, 0.01))
+    np.testing.assert_allclose(phi, cap, rtol=1e-4)

@@ -82,3 +82,20 @@ def test_lstm_heldout_refuses_bad_folders(tmp_path, runs):
     with pytest.raises(SystemExit) as e:
         _load("lstm_heldout").main(["--runs", *[r.format(missing=tmp_path) for r in runs]])
     assert e.value.code == 2
+
+
+def test_planner_rules_writes_table_and_json(tmp_path):
+    _load("planner_rules").main(["--out", str(tmp_path), "--seconds", "0.2", "--random", "1",
+                                 "--paper-like", "1", "--settings", "off/1", "0.1/2"])
+    d = json.loads((tmp_path / "planner-rules.json").read_text())
+    assert list(d["summary"]) == ["off/1", "0.1/2"]
+    assert d["summary"]["0.1/2"]["paper-like"]["runs"] == 1
+    assert "| 0.1/2 | paper-like | 1 |" in (tmp_path / "planner-rules.md").read_text()
+
+
+@pytest.mark.parametrize("args", [["--settings", "0.1"], ["--settings", "0/2"],
+                                  ["--random", "0", "--paper-like", "0"], ["--seconds", "nan"]])
+def test_planner_rules_refuses_bad_input(tmp_path, args):
+    with pytest.raises(SystemExit) as e:
+        _load("planner_rules").main(["--out", str(tmp_path), *args])
+    assert e.value.code == 2

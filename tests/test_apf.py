@@ -206,7 +206,8 @@ def test_edge_bound_brakes_with_the_friction_of_the_next_two_seconds():
     np.testing.assert_allclose(float(apf.lateral_bound(scene, x, y, V80)),
                                0.8 * 0.85 * 9.81, rtol=1e-4)
     cap = np.arcsin(np.sqrt(2 * 0.8 * 0.2 * 9.81 * 0.3) / V80)
+    step = jax.jit(lambda phi: apf.turn(scene, phi, x, y, V80, 0.01))
     phi = 0.0
     for _ in range(300):
-        phi = float(apf.turn(scene, phi, x, y, V80, 0.01))
-    np.testing.assert_allclose(phi, cap, rtol=1e-4)
+        phi = step(phi)
+    np.testing.assert_allclose(float(phi), cap, rtol=1e-4)

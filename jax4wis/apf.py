@@ -146,41 +146,64 @@ def lateral_bound(scene: Scene, x, y, vx, a_lat=None):
     return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx)
 
 
+def _pass_side(scene: Scene):
+    """+1 (left) or -1: the side with more room between obstacle and road edge (the left
+    in the default layout, as the field passes), and the offset h beyond the obstacle's
+    centre line that clears it by ``pass_margin``."""
+    room_l = scene.edge_left - (scene.obstacle_y + 0.5 * scene.obstacle_width)
+    room_r = (scene.obstacle_y - 0.5 * scene.obstacle_width) - scene.edge_right
+    h = 0.5 * scene.obstacle_width + scene.car_half_width + scene.pass_margin
+    return jnp.where(room_l >= room_r, 1.0, -1.0), h
+
+
 def pass_heading(scene: Scene, x, y, vx, a_app):
     """[rad] the least heading toward the passing side that still clears the obstacle.
 
-    The car passes on the side with more room between obstacle and road edge (the left
-    in the default layout, as the field does). In that side's coordinate the centre must
-    reach h = obstacle half width + car half width + ``pass_margin`` beyond the obstacle
-    centre line by the time t = d / vx its box reaches the obstacle box (d the gap in
-    X). Planning to use only the share k = ``pass_share`` of the approach's lateral
-    acceleration ``a_app``, the lateral speed it needs now is v = (h - y' - k a_app t^2 / 2) / t;
-    the heading is asin(v / vx) toward the passing side (v / vx capped at 0.99, which keeps
-    its gradient finite). Returns (side, heading): side
-    +1 (left) or -1, heading in that side's sense, -pi/2 where nothing is needed (v <= 0,
-    the obstacle passed or already cleared)."""
+    In the passing side's coordinate y' = side (y - obstacle_y) (``_pass_side``) the
+    centre must reach h = obstacle half width + car half width + ``pass_margin`` by the
+    time t = d / vx its box reaches the obstacle box (d the gap in X). Planning to use
+    only the share k = ``pass_share`` of the approach's lateral acceleration ``a_app``,
+    the lateral speed it needs now is v = (h - y' - k a_app t^2 / 2) / t; the heading is
+    asin(v / vx) toward the passing side (v / vx capped at 0.99, which keeps its gradient
+    finite). While the boxes overlap in X and y' < h, the heading is at least 0: no
+    lateral speed toward the obstacle. Returns (side, heading): side +1 (left) or -1,
+    heading in that side's sense, -pi/2 where nothing is needed (v <= 0, the obstacle
+    behind the car or already cleared, or ``pass_share`` inf: the rule off)."""
     vxs = jnp.maximum(vx, 0.1)
-    room_l = scene.edge_left - (scene.obstacle_y + 0.5 * scene.obstacle_width)
-    room_r = (scene.obstacle_y - 0.5 * scene.obstacle_width) - scene.edge_right
-    side = jnp.where(room_l >= room_r, 1.0, -1.0)
-    h = 0.5 * scene.obstacle_width + scene.car_half_width + scene.pass_margin
+    side, h = _pass_side(scene)
     yo = side * (y - scene.obstacle_y)
     d = scene.obstacle_x - 0.5 * scene.obstacle_length - scene.car_half_length - x
     t = jnp.maximum(d, 0.0) / vxs
-    v = (h - yo - 0.5 * scene.pass_share * a_app * t * t) / jnp.maximum(t, 1e-3)
-    need = (d > 0.0) & (yo < h) & (v > 0.0)
-    return side, jnp.where(need, jnp.arcsin(jnp.clip(v / vxs, 0.0, 0.99)), -0.5 * jnp.pi)
+    on = jnp.isfinite(scene.pass_share)        # inf: the rule off (no inf * 0 below)
+    k = jnp.where(on, scene.pass_share, 1.0)
+    v = (h - yo - 0.5 * k * a_app * t * t) / jnp.maximum(t, 1e-3)
+    need = on & (d > 0.0) & (yo < h) & (v > 0.0)
+    beside = on & (d <= 0.0) & (d > -scene.obstacle_length - 2.0 * scene.car_half_length) & (
+        yo < h)
+    least = jnp.where(beside, 0.0, -0.5 * jnp.pi)
+    return side, jnp.where(need, jnp.arcsin(jnp.clip(v / vxs, 0.0, 0.99)), least)
+
+
+#: friction samples along the approach (``_approach_bound``): 3 m apart at 100 m, against
+#: patches of 20 m and more in the sweep
+APPROACH_SAMPLES = 33
 
 
 def _approach_bound(scene: Scene, x, y, vx, a_lat):
     """[m/s^2] the lateral-acceleration bound over the rest of the approach to the
-    obstacle (the lowest friction from x to the obstacle where the map is known)."""
+    obstacle: with a known friction map, from the lowest friction from x to the obstacle
+    under the car's wheel tracks now and at the passing offset (the band it crosses)."""
     if a_lat is not None:
         return a_lat
     if scene.plan_road is None:
         return scene.a_lat_max
     t = jnp.maximum(scene.obstacle_x - x, 0.0) / jnp.maximum(vx, 0.1)
-    return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, look_s=t, n=17)
+    side, h = _pass_side(scene)
+    mu = jnp.minimum(
+        friction_ahead(scene.plan_road, x, y, vx, look_s=t, n=APPROACH_SAMPLES),
+        friction_ahead(scene.plan_road, x, scene.obstacle_y + side * h, vx, look_s=t,
+                       n=APPROACH_SAMPLES))
+    return ACCEL_SHARE * G * mu
 
 
 def turn(scene: Scene, phi, x, y, vx, dt, a_lat=None):

@@ -3,7 +3,8 @@ road-edge look-ahead (``apf.Scene.pass_share``, ``apf.Scene.edge_look_s``).
 
 Runs reproduce's loop (``--controller``, oracle forces, no noise) on two tuning families
 that the reported results do not use, for each setting SHARE/LOOK (SHARE ``off``
-switches the latest-pass rule off; ``off/1`` is the planner before the two rules):
+switches the latest-pass rule off; ``off/1`` is, up to the finer sampling of the friction
+ahead, the planner before the two rules):
 
 - random: ``--random`` scenes of the sweep's ranges (``scenarios.SWEEP``) from stream 17
   (reproduce's sweep uses 7), summarised over the feasible ones (``feasibility.label``);
@@ -59,15 +60,20 @@ def paper_like(n, seed=PAPER_LIKE_SEED):
     return out
 
 
+def _num(v):
+    return "n/a" if v is None else f"{v:.3f}"
+
+
 def markdown(res):
     rows = ["| setting (share / look s) | family | scenes | on road, no collision | collision "
             "| left road | median max departure [m] | p90 [m] |",
             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, fams in res["summary"].items():
         for fam, s in fams.items():
-            rows.append(f"| {name} | {fam} | {s['runs']} | {s['on_road_no_collision_rate']:.3f} "
-                        f"| {s['collision_rate']:.3f} | {s['left_road_rate']:.3f} "
-                        f"| {s['median_max_departure_m']:.3f} | {s['p90_max_departure_m']:.3f} |")
+            rows.append(f"| {name} | {fam} | {s['runs']} | "
+                        + " | ".join(_num(s[k]) for k in (
+                            "on_road_no_collision_rate", "collision_rate", "left_road_rate",
+                            "median_max_departure_m", "p90_max_departure_m")) + " |")
     return "\n".join(rows) + "\n"
 
 
@@ -88,6 +94,8 @@ def main(argv=None):
         settings = {s: parse_setting(s) for s in a.settings}
     except ValueError as err:
         ap.error(str(err))
+    if len(settings) < len(a.settings):
+        ap.error("--settings: a setting is given twice")
     if a.random < 0 or a.paper_like < 0 or a.random + a.paper_like < 1:
         ap.error("--random and --paper-like must be >= 0, at least one scene in all")
     if not (math.isfinite(a.seconds) and a.seconds > 0):
@@ -108,6 +116,8 @@ def main(argv=None):
         for sp in like]
     f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     n = int(round(a.seconds / reproduce.CONTROL_DT))
+    if n < 1:
+        ap.error(f"--seconds: at least one control period ({reproduce.CONTROL_DT} s)")
     res = {"command": " ".join(["python sim/planner_rules.py",
                                 *(sys.argv[1:] if argv is None else argv)]),
            "controller": a.controller, "estimator": "oracle", "seconds": a.seconds,
@@ -137,12 +147,13 @@ def main(argv=None):
             for i, m in enumerate(ms)
             if (i >= a.random or feasible[i]) and (m is None or m["collision"] or m["left_road"])]
         print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    table = markdown(res)
-    print(table)
-    if a.out:
+    if a.out:   # the numbers first: a failing table never loses the run
         os.makedirs(a.out, exist_ok=True)
         with open(os.path.join(a.out, "planner-rules.json"), "w") as f:
             json.dump(res, f, indent=1)
+    table = markdown(res)
+    print(table)
+    if a.out:
         with open(os.path.join(a.out, "planner-rules.md"), "w") as f:
             f.write(table)
     return res

@@ -155,13 +155,31 @@ def test_pass_heading_is_its_closed_form():
     side, least = apf.pass_heading(SCENE, 40.0, 0.5, v, a)
     assert float(side) == 1.0
     np.testing.assert_allclose(float(least), want(40.0, 0.5, 60.0), rtol=1e-5)
-    # nothing needed: far enough ahead, already beside at the offset, or past the box
-    for x, y in ((-60.0, 0.0), (40.0, h + 0.01), (60.0, 0.0)):
+    # nothing needed: far enough ahead, already at the offset, or the obstacle behind
+    for x, y in ((-60.0, 0.0), (40.0, h + 0.01), (75.0, 0.0)):
         assert float(apf.pass_heading(SCENE, x, y, v, a)[1]) == pytest.approx(-np.pi / 2)
+    # beside the box (overlapping it in X) short of the offset: no speed toward it
+    assert float(apf.pass_heading(SCENE, 60.0, 0.5, v, a)[1]) == 0.0
+    # the rule off
+    assert float(apf.pass_heading(SCENE.replace(pass_share=np.inf), 40.0, 0.5, v, a)[1]) \
+        == pytest.approx(-np.pi / 2)
     left = apf.Scene(obstacle_y=3.5)                  # more room on the right of it
     side, least = apf.pass_heading(left, 40.0, 3.3, v, a)
     assert float(side) == -1.0
     np.testing.assert_allclose(float(least), want(40.0, -(3.3 - 3.5), 60.0), rtol=1e-5)
+
+
+def test_turn_passes_on_the_right_where_the_rule_says_so():
+    """An obstacle left of the car with more room on its right, and a lane field pulling
+    left (toward Y = 3.5): the rule asks for a right turn the field does not, and one
+    planner step turns right at the rate bound a / v dt."""
+    scene = apf.Scene(obstacle_y=2.0, obstacle_x=40.0, lane_y=3.5, a_lane=-1.0)
+    a, x, y = float(scene.a_lat_max), 15.0, 0.5
+    side, least = apf.pass_heading(scene, x, y, V80, a)
+    assert float(side) == -1.0 and float(least) > 0.0
+    assert float(apf.heading(scene, x, y, V80)) > 0.0      # the field turns left
+    lim = a / V80 * 0.01
+    np.testing.assert_allclose(float(apf.turn(scene, 0.0, x, y, V80, 0.01)), -lim, rtol=1e-5)
 
 
 # (speed [km/h], patch mu, patch from, to [m], obstacle [m]): ice over the approach, where
@@ -207,6 +225,8 @@ def test_edge_bound_brakes_with_the_friction_of_the_next_two_seconds():
                                0.8 * 0.85 * 9.81, rtol=1e-4)
     cap = np.arcsin(np.sqrt(2 * 0.8 * 0.2 * 9.81 * 0.3) / V80)
     step = jax.jit(lambda phi: apf.turn(scene, phi, x, y, V80, 0.01))
+    # the first step turns at the dry rate bound, not the patch's
+    np.testing.assert_allclose(float(step(0.0)), 0.8 * 0.85 * 9.81 / V80 * 0.01, rtol=1e-4)
     phi = 0.0
     for _ in range(300):
         phi = step(phi)

@@ -94,6 +94,7 @@ def test_planner_rules_writes_table_and_json(tmp_path):
 
 
 @pytest.mark.parametrize("args", [["--settings", "0.1"], ["--settings", "0/2"],
+                                  ["--settings", "0.1/2", "0.1/2"], ["--seconds", "0.001"],
                                   ["--random", "0", "--paper-like", "0"], ["--seconds", "nan"]])
 def test_planner_rules_refuses_bad_input(tmp_path, args):
     with pytest.raises(SystemExit) as e:

@@ -184,26 +184,24 @@ def pass_heading(scene: Scene, x, y, vx, a_app):
     return side, jnp.where(need, jnp.arcsin(jnp.clip(v / vxs, 0.0, 0.99)), least)
 
 
-#: friction samples along the approach (``_approach_bound``): 3 m apart at 100 m, against
-#: patches of 20 m and more in the sweep
-APPROACH_SAMPLES = 33
+#: friction samples along the approach (``_approach_bound``): 6 m apart at 100 m, against
+#: patches of 20 m and more in the sweep (each sample is evaluated at every step of every
+#: MPC horizon: the planner's friction look-ups are a large part of the loop's cost)
+APPROACH_SAMPLES = 17
 
 
 def _approach_bound(scene: Scene, x, y, vx, a_lat):
     """[m/s^2] the lateral-acceleration bound over the rest of the approach to the
     obstacle: with a known friction map, from the lowest friction from x to the obstacle
-    under the car's wheel tracks now and at the passing offset (the band it crosses)."""
+    under the car's wheel tracks (a split-mu patch beside them, in the band the pass
+    crosses, counts only as far as it reaches under them)."""
     if a_lat is not None:
         return a_lat
     if scene.plan_road is None:
         return scene.a_lat_max
     t = jnp.maximum(scene.obstacle_x - x, 0.0) / jnp.maximum(vx, 0.1)
-    side, h = _pass_side(scene)
-    mu = jnp.minimum(
-        friction_ahead(scene.plan_road, x, y, vx, look_s=t, n=APPROACH_SAMPLES),
-        friction_ahead(scene.plan_road, x, scene.obstacle_y + side * h, vx, look_s=t,
-                       n=APPROACH_SAMPLES))
-    return ACCEL_SHARE * G * mu
+    return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, look_s=t,
+                                            n=APPROACH_SAMPLES)
 
 
 def turn(scene: Scene, phi, x, y, vx, dt, a_lat=None):

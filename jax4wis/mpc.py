@@ -40,7 +40,7 @@ from jax4wis.params import VehicleParams
 NX, NU, NY = 5, 4, 2
 #: the MPC's QP settings: tolerance 1e-3 (with polishing the first move is within 1e-3
 #: deg of OSQP's), at most 300 iterations, rho 10 for the stage with soft rows, and
-#: under vmap the compacting batch solver (``qp.solve_batch``: 247 against 64 simulated
+#: under vmap the compacting batch solver (``qp.solve_batch``: 332 against 276 simulated
 #: scenario-seconds per second at batch 1024 on 2 CPU cores, bench/README.md)
 MPC_QP = qp.QPSettings(tol=1e-3, maxiter=300, rho=0.1, rho_soft=10.0, compact=True)
 

@@ -193,8 +193,7 @@ APPROACH_SAMPLES = 17
 def _approach_bound(scene: Scene, x, y, vx, a_lat):
     """[m/s^2] the lateral-acceleration bound over the rest of the approach to the
     obstacle: with a known friction map, from the lowest friction from x to the obstacle
-    under the car's wheel tracks (a split-mu patch beside them, in the band the pass
-    crosses, counts only as far as it reaches under them)."""
+    under the car's wheel tracks now (not over the band the pass will cross)."""
     if a_lat is not None:
         return a_lat
     if scene.plan_road is None:

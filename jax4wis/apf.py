@@ -135,15 +135,17 @@ def friction_ahead(road, x, y, vx, look_s=LOOK_S, half_track=0.9, n=9):
     return jnp.min(mu)
 
 
-def lateral_bound(scene: Scene, x, y, vx, a_lat=None):
+def lateral_bound(scene: Scene, x, y, vx, a_lat=None, look_s=LOOK_S, n=9):
     """[m/s^2] the reference's lateral-acceleration bound at (x, y): ``a_lat`` where
     given (e.g. from a friction estimate), else ``a_lat_max``, or with a known friction
-    map ACCEL_SHARE g ``friction_ahead``."""
+    map ACCEL_SHARE g ``friction_ahead`` over the next ``look_s`` seconds (``n``
+    samples; the turn-rate bound's 1 s by default, longer windows for the latest-pass
+    rule and the edge bound)."""
     if a_lat is not None:
         return a_lat
     if scene.plan_road is None:
         return scene.a_lat_max
-    return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx)
+    return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, look_s, n=n)
 
 
 def _pass_side(scene: Scene):
@@ -191,16 +193,11 @@ APPROACH_SAMPLES = 17
 
 
 def _approach_bound(scene: Scene, x, y, vx, a_lat):
-    """[m/s^2] the lateral-acceleration bound over the rest of the approach to the
-    obstacle: with a known friction map, from the lowest friction from x to the obstacle
-    under the car's wheel tracks now (not over the band the pass will cross)."""
-    if a_lat is not None:
-        return a_lat
-    if scene.plan_road is None:
-        return scene.a_lat_max
+    """[m/s^2] ``lateral_bound`` over the rest of the approach to the obstacle: with a
+    known friction map, from the lowest friction from x to the obstacle under the car's
+    wheel tracks now (not over the band the pass will cross)."""
     t = jnp.maximum(scene.obstacle_x - x, 0.0) / jnp.maximum(vx, 0.1)
-    return ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, look_s=t,
-                                            n=APPROACH_SAMPLES)
+    return lateral_bound(scene, x, y, vx, a_lat, look_s=t, n=APPROACH_SAMPLES)
 
 
 def turn(scene: Scene, phi, x, y, vx, dt, a_lat=None):
@@ -217,9 +214,8 @@ def turn(scene: Scene, phi, x, y, vx, dt, a_lat=None):
     a = lateral_bound(scene, x, y, vx, a_lat)
     side, least = pass_heading(scene, x, y, vx, _approach_bound(scene, x, y, vx, a_lat))
     target = jnp.where(side > 0, jnp.maximum(target, least), jnp.minimum(target, -least))
-    # (v sin phi)^2 <= 2 a_edge room
-    a_edge = a if (a_lat is not None or scene.plan_road is None) else jnp.minimum(
-        a, ACCEL_SHARE * G * friction_ahead(scene.plan_road, x, y, vx, scene.edge_look_s, n=17))
+    # (v sin phi)^2 <= 2 a_edge room (a_edge = a without a friction map)
+    a_edge = jnp.minimum(a, lateral_bound(scene, x, y, vx, a_lat, scene.edge_look_s, n=17))
     vxs = jnp.maximum(vx, 0.1)
     room_l = jnp.maximum(scene.edge_left - scene.car_half_width - y, 0.0)
     room_r = jnp.maximum(y - scene.edge_right - scene.car_half_width, 0.0)

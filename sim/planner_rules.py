@@ -103,17 +103,15 @@ def main(argv=None):
 
     import jax.numpy as jnp
 
-    from jax4wis import metrics, scenarios, units
+    from jax4wis import metrics, scenarios
     from jax4wis.apps import reproduce
 
     specs = scenarios.sample(scenarios.SWEEP, a.random, 0, STREAM)
     feasible = [lb["feasible"] for lb in reproduce.sweep_labels(specs)]
     like = paper_like(a.paper_like)
-    base = [reproduce._scenario(sp, 0.0) for sp in specs] + [
-        scenarios.paper_scenario(speed=units.kmh(sp["speed_kmh"]), mu_low=sp["mu_low"],
-                                 patch=(sp["patch_x0_m"], sp["patch_x1_m"]),
-                                 obstacle_x=sp["obstacle_x_m"], planner=reproduce.PLANNER)
-        for sp in like]
+    # both families as reproduce's sweep builds its scenes (a paper-like spec has no
+    # noise seed and a full-width patch)
+    base = [reproduce._scenario(sp, 0.0) for sp in specs + like]
     f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     n = int(round(a.seconds / reproduce.CONTROL_DT))
     if n < 1:
